@@ -1,0 +1,1 @@
+"""Actors: TADPoLe environment variants and the actor process."""

@@ -1,0 +1,1 @@
+"""Benchmarks that print figures (`tadpole bench ...`); they are not timed tests."""

@@ -1,0 +1,1 @@
+"""Reward server: the pure reward math, scorers behind one interface, batching, gRPC."""
