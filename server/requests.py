@@ -1,0 +1,117 @@
+"""Validation of score requests, shared by every protocol (gRPC now, HTTP alongside).
+
+A protocol shell decodes its body into plain values and calls `parse_score_request`, which
+returns a `ScoreJob` or raises `InvalidRequest` with a one-line reason. Nothing is silently
+corrected.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tadpole.server.reward import W_ALIGN, W_REC
+from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
+from tadpole.wire import WireError, decode_frames
+
+MAX_WEIGHT = 1e6
+"""Largest accepted w_align / w_rec."""
+
+
+class InvalidRequest(ValueError):
+    """A request that cannot be scored as sent; the message is one line, fit for a client."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one request may ask for."""
+
+    max_request_frames: int = 256
+    """Frames per request."""
+    max_frame_side: int = 2048
+    """Pixels per frame side (H and W)."""
+    max_prompt_chars: int = 512
+    """Characters per prompt."""
+    max_noise_samples: int = 16
+    """Noise draws per frame."""
+
+
+@dataclass(frozen=True)
+class Defaults:
+    """What a request gets for the parameters it leaves unset."""
+
+    noise_range: tuple[int, int] = NOISE_RANGE_IMAGE
+    w_align: float = W_ALIGN
+    w_rec: float = W_REC
+    noise_samples: int = 1
+
+
+def _check_weight(name: str, value: float | None, default: float) -> float:
+    if value is None:
+        return default
+    if not math.isfinite(value) or not 0.0 <= value <= MAX_WEIGHT:
+        raise InvalidRequest(f"{name} must be finite and in [0, {MAX_WEIGHT:g}], got {value}")
+    return float(value)
+
+
+def parse_score_request(
+    *,
+    prompt: str,
+    frames: bytes,
+    shape: Sequence[int],
+    seeds: Sequence[int],
+    noise_range: tuple[int, int] | None,
+    w_align: float | None,
+    w_rec: float | None,
+    noise_samples: int,
+    limits: Limits,
+    defaults: Defaults,
+    num_train_timesteps: int,
+) -> ScoreJob:
+    """Plain request values -> a validated ScoreJob, or InvalidRequest with the reason."""
+    if not prompt or not prompt.strip():
+        raise InvalidRequest("prompt is empty")
+    if len(prompt) > limits.max_prompt_chars:
+        raise InvalidRequest(
+            f"prompt has {len(prompt)} characters; the limit is {limits.max_prompt_chars}"
+        )
+    try:
+        batch = decode_frames(
+            frames, shape, max_frames=limits.max_request_frames, max_side=limits.max_frame_side
+        )
+    except WireError as e:
+        raise InvalidRequest(str(e)) from None
+    n = batch.shape[0]
+    if len(seeds) not in (0, n):
+        raise InvalidRequest(f"{len(seeds)} seeds for {n} frames: send none or one per frame")
+    seed_array = (
+        np.asarray(seeds, dtype=np.uint64)
+        if len(seeds)
+        else np.frombuffer(secrets.token_bytes(8 * n), dtype=np.uint64).copy()
+    )
+    if noise_range is None:
+        noise_range = defaults.noise_range
+    low, high = int(noise_range[0]), int(noise_range[1])
+    if not 0 <= low < high <= num_train_timesteps:
+        raise InvalidRequest(
+            f"noise_range [{low}, {high}) must satisfy 0 <= low < high <= {num_train_timesteps}"
+        )
+    if noise_samples == 0:
+        noise_samples = defaults.noise_samples
+    if not 1 <= noise_samples <= limits.max_noise_samples:
+        raise InvalidRequest(
+            f"noise_samples must be in [1, {limits.max_noise_samples}], got {noise_samples}"
+        )
+    return ScoreJob(
+        frames=batch,
+        prompt=prompt,
+        seeds=seed_array,
+        noise_range=(low, high),
+        w_align=_check_weight("w_align", w_align, defaults.w_align),
+        w_rec=_check_weight("w_rec", w_rec, defaults.w_rec),
+        noise_samples=int(noise_samples),
+    )

@@ -1,0 +1,92 @@
+"""The TADPoLe reward math (paper Section 3), as plain functions over tensors.
+
+No model, no config, no device choice: the diffusion scorer, the mock scorer, the video
+aggregator and the tests all call these and nothing re-derives them.
+
+    align  = mean((eps_cond - eps_uncond)^2)
+    rec    = mean((eps_uncond - eps)^2) - mean((eps_cond - eps)^2)
+    reward = symlog(w_align * align) + symlog(w_rec * rec),  symlog(x) = sign(x) log(1 + |x|)
+
+Means are per sample, over every non-batch dimension (C, H, W of the latent).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+W_ALIGN = 2000.0
+"""Default weight of the alignment term (paper: w1)."""
+W_REC = 200.0
+"""Default weight of the reconstruction term (paper: w2)."""
+
+PredictionType = Literal["epsilon", "v_prediction", "sample"]
+
+
+def _acc_dtype(*xs: torch.Tensor) -> torch.dtype:
+    """At least float32: half-precision squares would lose the small differences."""
+    dtype = torch.float32
+    for x in xs:
+        dtype = torch.promote_types(dtype, x.dtype)
+    return dtype
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    """sign(x) * log(1 + |x|)."""
+    return torch.sign(x) * torch.log1p(torch.abs(x))
+
+
+def _per_sample_mean(x: torch.Tensor) -> torch.Tensor:
+    """Mean over every dimension but the first: (B, ...) -> (B,)."""
+    return x.reshape(x.shape[0], -1).mean(dim=1)
+
+
+def align_rec(
+    noise: torch.Tensor, eps_uncond: torch.Tensor, eps_cond: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample (align, rec) from the source noise and the two noise predictions, each (B, ...)."""
+    if not (noise.shape == eps_uncond.shape == eps_cond.shape):
+        raise ValueError(
+            f"shapes differ: noise {tuple(noise.shape)}, eps_uncond {tuple(eps_uncond.shape)}, "
+            f"eps_cond {tuple(eps_cond.shape)}"
+        )
+    if noise.dim() < 1:
+        raise ValueError("inputs need a batch dimension")
+    dtype = _acc_dtype(noise, eps_uncond, eps_cond)
+    noise, eps_uncond, eps_cond = noise.to(dtype), eps_uncond.to(dtype), eps_cond.to(dtype)
+    align = _per_sample_mean((eps_cond - eps_uncond) ** 2)
+    rec = _per_sample_mean((eps_uncond - noise) ** 2) - _per_sample_mean((eps_cond - noise) ** 2)
+    return align, rec
+
+
+def combine(
+    align: torch.Tensor, rec: torch.Tensor, w_align: float = W_ALIGN, w_rec: float = W_REC
+) -> torch.Tensor:
+    """reward = symlog(w_align * align) + symlog(w_rec * rec), elementwise."""
+    return symlog(w_align * align) + symlog(w_rec * rec)
+
+
+def _broadcast_like(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """(B,) -> (B, 1, ..., 1) to broadcast against x of shape (B, ...)."""
+    return a.reshape(a.shape[0], *([1] * (x.dim() - 1))).to(x.dtype)
+
+
+def to_epsilon(
+    prediction: torch.Tensor,
+    x_t: torch.Tensor,
+    alpha_bar_t: torch.Tensor,
+    prediction_type: PredictionType,
+) -> torch.Tensor:
+    """Turn a model output into a noise prediction, given x_t = sqrt(a) x0 + sqrt(1 - a) eps.
+
+    `alpha_bar_t` is the cumulative alpha product at each sample's timestep, shape (B,).
+    """
+    if prediction_type == "epsilon":
+        return prediction
+    a = _broadcast_like(alpha_bar_t, x_t)
+    if prediction_type == "v_prediction":  # v = sqrt(a) eps - sqrt(1 - a) x0
+        return a.sqrt() * prediction + (1 - a).sqrt() * x_t
+    if prediction_type == "sample":  # prediction is x0
+        return (x_t - a.sqrt() * prediction) / (1 - a).sqrt()
+    raise ValueError(f"unknown prediction_type {prediction_type!r}")

@@ -1,0 +1,163 @@
+"""One small interface for scoring frames, and what every implementation shares.
+
+A `Scorer` takes a list of `ScoreJob`s (one per request, each a batch of frames with one
+prompt) and returns one `FrameTerms` per job. The diffusion scorer, the mock scorer and the
+remote client fit it, and the dynamic batcher hands a scorer many requests' jobs at once.
+
+Per-frame randomness comes from the frame's own seed (`draw_frame_noise`), so a frame's
+reward does not depend on what else shares its batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from tadpole.server.reward import W_ALIGN, W_REC, PredictionType, combine
+
+NOISE_RANGE_IMAGE = (400, 500)
+"""Default noise-level range [low, high) for image goal tasks (paper; Meta-World too)."""
+NOISE_RANGE_VIDEO = (500, 600)
+"""Noise-level range for Video-TADPoLe."""
+
+
+@dataclass(frozen=True)
+class ScoreJob:
+    """One validated request: N frames, one prompt, a seed per frame."""
+
+    frames: np.ndarray
+    """(N, H, W, 3) uint8 RGB."""
+    prompt: str
+    seeds: np.ndarray
+    """(N,) uint64, one per frame."""
+    noise_range: tuple[int, int] = NOISE_RANGE_IMAGE
+    """Integer timesteps are drawn from [low, high)."""
+    w_align: float = W_ALIGN
+    w_rec: float = W_REC
+    noise_samples: int = 1
+    """Noise draws per frame; the frame's terms are their mean."""
+
+    @property
+    def n(self) -> int:
+        """Number of frames."""
+        return int(self.frames.shape[0])
+
+
+@dataclass(frozen=True)
+class FrameTerms:
+    """Per-frame results of one job, each (N,)."""
+
+    reward: np.ndarray
+    align: np.ndarray
+    rec: np.ndarray
+    timesteps: np.ndarray
+    """Noise level of each frame's first draw."""
+
+
+@dataclass(frozen=True)
+class ScorerInfo:
+    """What a scorer is, for GetInfo and logs."""
+
+    kind: str
+    model: str
+    dtype: str
+    device: str
+    resolution: int
+    prediction_type: PredictionType
+    num_train_timesteps: int
+
+
+class Scorer(Protocol):
+    """Scores batches of frames against prompts."""
+
+    info: ScorerInfo
+
+    def score(self, jobs: Sequence[ScoreJob]) -> list[FrameTerms]:
+        """One FrameTerms per job, in order; all jobs may be computed in one model pass."""
+        ...
+
+
+@dataclass(frozen=True)
+class FrameNoise:
+    """A frame's random draws, all from its seed: K noise levels, K source noises, VAE noise."""
+
+    timesteps: torch.Tensor
+    """(K,) int64."""
+    noise: torch.Tensor
+    """(K, C, h, w) float32."""
+    vae_noise: torch.Tensor | None
+    """(C, h, w) float32, for sampling the VAE posterior; None when not asked for."""
+
+
+def draw_frame_noise(
+    seed: int,
+    latent_shape: tuple[int, int, int],
+    noise_range: tuple[int, int],
+    noise_samples: int,
+    *,
+    vae_sample: bool,
+) -> FrameNoise:
+    """Draw one frame's randomness on the CPU from its seed alone.
+
+    Order: VAE noise, then (t, eps) per draw. Draw k is the same whatever K is, so K = 1
+    gives the first of K = 4's draws.
+    """
+    gen = torch.Generator(device="cpu").manual_seed(int(seed))
+    vae_noise = torch.randn(latent_shape, generator=gen) if vae_sample else None
+    low, high = noise_range
+    ts, eps = [], []
+    for _ in range(noise_samples):
+        ts.append(torch.randint(low, high, (1,), generator=gen))
+        eps.append(torch.randn(latent_shape, generator=gen))
+    return FrameNoise(torch.cat(ts), torch.stack(eps), vae_noise)
+
+
+def draw_batch_noise(
+    jobs: Sequence[ScoreJob], latent_shape: tuple[int, int, int], *, vae_sample: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Stack every frame's draws over all jobs: t (M,), eps (M, C, h, w), vae noise (F, C, h, w).
+
+    F is the total number of frames and M = sum over frames of their noise_samples, frame-major.
+    """
+    ts, eps, vae = [], [], []
+    for job in jobs:
+        for seed in job.seeds:
+            d = draw_frame_noise(
+                int(seed), latent_shape, job.noise_range, job.noise_samples, vae_sample=vae_sample
+            )
+            ts.append(d.timesteps)
+            eps.append(d.noise)
+            if d.vae_noise is not None:
+                vae.append(d.vae_noise)
+    return torch.cat(ts), torch.cat(eps), (torch.stack(vae) if vae_sample else None)
+
+
+def split_terms(
+    jobs: Sequence[ScoreJob],
+    align: torch.Tensor,
+    rec: torch.Tensor,
+    timesteps: torch.Tensor,
+) -> list[FrameTerms]:
+    """Average each frame's K draws and cut the flat (M,) draws back into per-job results."""
+    out, start = [], 0
+    for job in jobs:
+        k = job.noise_samples
+        stop = start + job.n * k
+        a = align[start:stop].reshape(job.n, k).mean(dim=1)  # (N,)
+        r = rec[start:stop].reshape(job.n, k).mean(dim=1)  # (N,)
+        t = timesteps[start:stop].reshape(job.n, k)[:, 0]  # (N,)
+        reward = combine(a, r, job.w_align, job.w_rec)
+        out.append(
+            FrameTerms(
+                reward=reward.float().cpu().numpy(),
+                align=a.float().cpu().numpy(),
+                rec=r.float().cpu().numpy(),
+                timesteps=t.cpu().numpy().astype(np.int32),
+            )
+        )
+        start = stop
+    return out

@@ -1,0 +1,311 @@
+"""The gRPC reward server: a thin shell around a scorer and the dynamic batcher.
+
+The servicer decodes and validates (`tadpole.server.requests`), submits to the batcher and
+encodes; bad input gets INVALID_ARGUMENT with a one-line reason, never a traceback. The server
+listens before the model is loaded; `grpc.health.v1` says SERVING only once it is loaded and
+warmed up. Server reflection is on.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent import futures
+from dataclasses import dataclass, field
+from typing import Literal
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+import tadpole
+from tadpole.protos import reward_pb2, reward_pb2_grpc
+from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
+from tadpole.server.requests import Defaults, InvalidRequest, Limits, parse_score_request
+from tadpole.server.scorer import NOISE_RANGE_IMAGE, FrameTerms, ScoreJob, Scorer
+
+log = logging.getLogger("tadpole.server")
+
+SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """`tadpole serve`: the reward server."""
+
+    scorer: Literal["mock", "diffusion"] = field(
+        default="mock", metadata={"help": "mock (no model, for tests) or diffusion"}
+    )
+    model: str = field(
+        default="stabilityai/stable-diffusion-2-1-base",
+        metadata={"help": "diffusers folder or Hub id in the local HF cache (diffusion scorer)"},
+    )
+    host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
+    port: int = field(default=50051, metadata={"help": "gRPC port (0 picks a free one)"})
+    port_file: str | None = field(
+        default=None, metadata={"help": "write the bound port to this file once listening"}
+    )
+    max_batch: int = field(
+        default=32, metadata={"help": "noise draws (frames x noise_samples) per model call"}
+    )
+    max_delay_ms: float = field(
+        default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
+    )
+    max_queue: int = field(
+        default=1024, metadata={"help": "queued requests before RESOURCE_EXHAUSTED"}
+    )
+    mock_latency_ms: float = field(
+        default=0.0, metadata={"help": "mock scorer: simulated model time per batch"}
+    )
+    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:1, ..."})
+    dtype: Literal["auto", "float32", "float16", "bfloat16"] = field(
+        default="auto", metadata={"help": "auto: float16 on GPU, float32 on CPU"}
+    )
+    noise_range: tuple[int, int] = field(
+        default=NOISE_RANGE_IMAGE, metadata={"help": "default noise-level range [low, high)"}
+    )
+    w_align: float = field(default=2000.0, metadata={"help": "default alignment weight (w1)"})
+    w_rec: float = field(default=200.0, metadata={"help": "default reconstruction weight (w2)"})
+    noise_samples: int = field(
+        default=1, metadata={"help": "default noise draws averaged per frame"}
+    )
+    max_request_frames: int = field(default=256, metadata={"help": "frames per request"})
+    max_frame_side: int = field(default=2048, metadata={"help": "pixels per frame side"})
+    max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
+    threads: int = field(default=64, metadata={"help": "gRPC worker threads"})
+    warmup: bool = field(default=True, metadata={"help": "score a dummy batch before SERVING"})
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(
+            max_request_frames=self.max_request_frames, max_frame_side=self.max_frame_side
+        )
+
+    @property
+    def defaults(self) -> Defaults:
+        return Defaults(
+            noise_range=self.noise_range,
+            w_align=self.w_align,
+            w_rec=self.w_rec,
+            noise_samples=self.noise_samples,
+        )
+
+    @property
+    def max_message_bytes(self) -> int:
+        return int(self.max_message_mb * 1024 * 1024)
+
+
+def build_scorer(config: ServeConfig) -> Scorer:
+    """The scorer a config names (imports torch-heavy code only when needed)."""
+    if config.scorer == "mock":
+        from tadpole.server.mock import MockScorer
+
+        return MockScorer(latency_s=config.mock_latency_ms / 1000.0)
+    from tadpole.server.diffusion import DiffusionScorer
+
+    return DiffusionScorer(config.model, device=config.device, dtype=config.dtype)
+
+
+class ScoringCore:
+    """The scorer behind the batcher: what every protocol shell submits to."""
+
+    def __init__(self, scorer: Scorer, config: ServeConfig):
+        self.scorer = scorer
+        self.config = config
+        self.batcher: DynamicBatcher[ScoreJob, FrameTerms] = DynamicBatcher(
+            scorer.score,
+            max_batch=config.max_batch,
+            max_delay_s=config.max_delay_ms / 1000.0,
+            max_queue=config.max_queue,
+            name="tadpole-batcher",
+        )
+
+    def parse(self, **values) -> ScoreJob:
+        """Validate plain request values against this server's limits and defaults."""
+        return parse_score_request(
+            **values,
+            limits=self.config.limits,
+            defaults=self.config.defaults,
+            num_train_timesteps=self.scorer.info.num_train_timesteps,
+        )
+
+    def submit(self, job: ScoreJob, deadline: float | None) -> futures.Future[FrameTerms]:
+        """Queue a job; raises QueueFull."""
+        return self.batcher.submit(job, size=job.n * job.noise_samples, deadline=deadline)
+
+    def warmup(self) -> None:
+        """Score one dummy frame so the first real request pays no start-up cost."""
+        frame = np.zeros((1, 64, 64, 3), np.uint8)
+        self.scorer.score([ScoreJob(frame, "warm-up", np.zeros(1, np.uint64))])
+
+    def info(self) -> reward_pb2.Info:
+        s, c = self.scorer.info, self.config
+        return reward_pb2.Info(
+            version=tadpole.__version__,
+            scorer=s.kind,
+            model=s.model,
+            dtype=s.dtype,
+            device=s.device,
+            resolution=s.resolution,
+            prediction_type=s.prediction_type,
+            num_train_timesteps=s.num_train_timesteps,
+            w_align=c.w_align,
+            w_rec=c.w_rec,
+            noise_range=reward_pb2.NoiseRange(low=c.noise_range[0], high=c.noise_range[1]),
+            noise_samples=c.noise_samples,
+            limits=reward_pb2.Limits(
+                max_batch=c.max_batch,
+                max_request_frames=c.max_request_frames,
+                max_frame_side=c.max_frame_side,
+                max_prompt_chars=c.limits.max_prompt_chars,
+                max_noise_samples=c.limits.max_noise_samples,
+                max_message_bytes=c.max_message_bytes,
+                max_queue=c.max_queue,
+                max_delay_ms=c.max_delay_ms,
+            ),
+        )
+
+    def close(self) -> None:
+        self.batcher.close()
+
+
+class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
+    """gRPC shell: decode, validate, submit, encode."""
+
+    def __init__(self, ready: Callable[[], ScoringCore | None]):
+        self._ready = ready
+
+    def _core(self, context: grpc.ServicerContext) -> ScoringCore:
+        core = self._ready()
+        if core is None:
+            context.abort(grpc.StatusCode.UNAVAILABLE, "the model is still loading; retry")
+        assert core is not None
+        return core
+
+    def Score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
+        core = self._core(context)
+        try:
+            job = core.parse(
+                prompt=request.prompt,
+                frames=request.frames,
+                shape=list(request.shape),
+                seeds=list(request.seeds),
+                noise_range=(
+                    (request.noise_range.low, request.noise_range.high)
+                    if request.HasField("noise_range")
+                    else None
+                ),
+                w_align=request.w_align if request.HasField("w_align") else None,
+                w_rec=request.w_rec if request.HasField("w_rec") else None,
+                noise_samples=request.noise_samples,
+            )
+        except InvalidRequest as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        remaining = context.time_remaining()
+        deadline = None if remaining is None else time.monotonic() + remaining
+        try:
+            future = core.submit(job, deadline)
+        except QueueFull as e:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{e}; retry with backoff")
+        context.add_callback(future.cancel)  # client gone: drop the work if not started
+        try:
+            terms = future.result(timeout=remaining)
+        except (DeadlineExpired, futures.TimeoutError):
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed before scoring")
+        except futures.CancelledError:
+            context.abort(grpc.StatusCode.CANCELLED, "cancelled")
+        except Exception as e:
+            log.exception("scoring failed")
+            context.abort(grpc.StatusCode.INTERNAL, f"scoring failed: {type(e).__name__}")
+        return reward_pb2.ScoreResponse(
+            rewards=terms.reward.tolist(),
+            align=terms.align.tolist(),
+            rec=terms.rec.tolist(),
+            seeds=job.seeds.tolist(),
+            timesteps=terms.timesteps.tolist(),
+        )
+
+    def GetInfo(self, request: reward_pb2.GetInfoRequest, context: grpc.ServicerContext):
+        return self._core(context).info()
+
+
+class RewardServer:
+    """A gRPC server that listens at once and loads its scorer in the background.
+
+    Health is NOT_SERVING until the scorer is loaded and warmed up, then SERVING.
+    """
+
+    def __init__(self, config: ServeConfig, scorer_factory: Callable[[], Scorer] | None = None):
+        self.config = config
+        self._factory = scorer_factory or (lambda: build_scorer(config))
+        self.core: ScoringCore | None = None
+        self.load_error: BaseException | None = None
+        self._loaded = threading.Event()
+        self.health = health.HealthServicer()
+        opts = [
+            ("grpc.max_receive_message_length", config.max_message_bytes),
+            ("grpc.max_send_message_length", config.max_message_bytes),
+            ("grpc.so_reuseport", 0),
+        ]
+        self.grpc = grpc.server(
+            futures.ThreadPoolExecutor(config.threads, thread_name_prefix="tadpole-rpc"),
+            options=opts,
+        )
+        reward_pb2_grpc.add_RewardServiceServicer_to_server(
+            RewardServicer(lambda: self.core), self.grpc
+        )
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
+        self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
+        try:
+            from grpc_reflection.v1alpha import reflection
+
+            names = (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)
+            reflection.enable_server_reflection(names, self.grpc)
+        except ImportError:  # reflection is part of the server extra; optional here
+            pass
+        self.port = 0
+
+    def _set_health(self, status) -> None:
+        self.health.set("", status)
+        self.health.set(SERVICE_NAME, status)
+
+    def start(self) -> int:
+        """Listen, then load the scorer in the background. Returns the bound port."""
+        address = f"{self.config.host}:{self.config.port}"
+        self.port = self.grpc.add_insecure_port(address)
+        if self.port == 0:
+            raise OSError(f"could not listen on {address}")
+        self.grpc.start()
+        threading.Thread(target=self._load, name="tadpole-load", daemon=True).start()
+        return self.port
+
+    def _load(self) -> None:
+        try:
+            core = ScoringCore(self._factory(), self.config)
+            if self.config.warmup:
+                core.warmup()
+            self.core = core
+            self._set_health(health_pb2.HealthCheckResponse.SERVING)
+        except BaseException as e:  # reported by wait_ready / the serve command
+            self.load_error = e
+            log.error("loading the scorer failed: %s", e)
+        finally:
+            self._loaded.set()
+
+    def wait_ready(self, timeout: float | None = None) -> ScoringCore:
+        """Block until loaded; re-raise a load failure."""
+        if not self._loaded.wait(timeout):
+            raise TimeoutError(f"scorer not loaded within {timeout} s")
+        if self.load_error is not None:
+            raise self.load_error
+        assert self.core is not None
+        return self.core
+
+    def stop(self, grace: float | None = 1.0) -> None:
+        """Stop serving: NOT_SERVING, finish in-flight RPCs within `grace`, close the batcher."""
+        self.health.enter_graceful_shutdown()
+        self.grpc.stop(grace).wait()
+        if self.core is not None:
+            self.core.close()

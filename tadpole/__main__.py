@@ -1,0 +1,5 @@
+import sys
+
+from tadpole.cli import main
+
+sys.exit(main())

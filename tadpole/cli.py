@@ -1,0 +1,177 @@
+"""The `tadpole` command: one entry point with subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from tadpole.config import add_arguments, from_args
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from tadpole.server.models import ModelNotFoundError, offline
+    from tadpole.server.service import RewardServer, ServeConfig
+
+    offline()
+    config = from_args(ServeConfig, args)
+    server = RewardServer(config)
+    port = server.start()
+    what = config.model if config.scorer == "diffusion" else "mock"
+    print(f"tadpole serve: listening on {config.host}:{port}; loading {config.scorer} "
+          f"scorer ({what})", flush=True)
+    if config.port_file:
+        Path(config.port_file).write_text(f"{port}\n")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        core = server.wait_ready()
+    except ModelNotFoundError as e:
+        print(f"tadpole serve: {e}", file=sys.stderr)
+        server.stop(0)
+        return 2
+    except Exception as e:
+        print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}",
+              file=sys.stderr)
+        server.stop(0)
+        return 1
+    info = core.scorer.info
+    print(f"tadpole serve: SERVING {info.kind} scorer on {info.device} ({info.dtype}, "
+          f"{info.resolution}px, {info.prediction_type}); max batch {config.max_batch}, "
+          f"max delay {config.max_delay_ms} ms", flush=True)
+    stop.wait()
+    print("tadpole serve: shutting down", flush=True)
+    server.stop(grace=2.0)
+    return 0
+
+
+def _load_image(path: str):
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+
+
+def _score(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    if sum(x is not None for x in (args.server, args.model)) + (args.scorer == "mock") != 1:
+        print("tadpole score: give exactly one of --server HOST:PORT, --model DIR or "
+              "--scorer mock", file=sys.stderr)
+        return 2
+    images = [_load_image(p) for p in args.images]
+    seeds = [args.seed + i for i in range(len(images))]
+    if args.server:
+        from tadpole.client import RewardClient
+
+        with RewardClient(args.server, timeout_s=args.timeout) as client:
+            results = [
+                client.score(im, args.prompt, [s], noise_samples=args.noise_samples)
+                for im, s in zip(images, seeds, strict=True)
+            ]
+        rows = [(r.rewards[0], r.align[0], r.rec[0]) for r in results]
+    else:
+        from tadpole.server.models import ModelNotFoundError, offline
+        from tadpole.server.scorer import ScoreJob
+
+        offline()
+        try:
+            scorer = _local_scorer(args)
+        except ModelNotFoundError as e:
+            print(f"tadpole score: {e}", file=sys.stderr)
+            return 2
+        jobs = [
+            ScoreJob(im[None], args.prompt, np.array([s], np.uint64),
+                     noise_samples=max(1, args.noise_samples))
+            for im, s in zip(images, seeds, strict=True)
+        ]
+        terms = scorer.score(jobs)
+        rows = [(t.reward[0], t.align[0], t.rec[0]) for t in terms]
+    for path, (reward, align, rec) in zip(args.images, rows, strict=True):
+        print(f"{path}\treward={reward:.6f}\talign={align:.6g}\trec={rec:.6g}")
+    return 0
+
+
+def _local_scorer(args: argparse.Namespace):
+    if args.scorer == "mock":
+        from tadpole.server.mock import MockScorer
+
+        return MockScorer()
+    from tadpole.server.diffusion import DiffusionScorer
+
+    return DiffusionScorer(args.model, device=args.device)
+
+
+def _make_tiny_model(args: argparse.Namespace) -> int:
+    from tadpole.server.tiny import make_tiny_model
+
+    out = make_tiny_model(args.dir, resolution=args.resolution,
+                          prediction_type=args.prediction_type, seed=args.seed)
+    print(f"wrote a tiny random-weight SD pipeline ({args.resolution}px, "
+          f"{args.prediction_type}) to {out}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from tadpole.benchmarks import run
+
+    return run(args.name, args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from tadpole.server.service import ServeConfig
+
+    parser = argparse.ArgumentParser(
+        prog="tadpole", description="TADPoLe: dense RL rewards from text-to-image diffusion."
+    )
+    parser.add_argument("--log-level", default="WARNING", help="Python logging level")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="run the gRPC reward server",
+                       description=ServeConfig.__doc__)
+    add_arguments(p, ServeConfig)
+    p.set_defaults(fn=_serve)
+
+    p = sub.add_parser("score", help="score image files against a prompt, one line each")
+    p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
+    p.add_argument("--prompt", required=True, help="text prompt, e.g. 'a person standing'")
+    p.add_argument("--server", help="score on a running server at HOST:PORT")
+    p.add_argument("--model", help="score in this process with a diffusers folder or Hub id")
+    p.add_argument("--scorer", choices=["mock"], help="score in-process with the mock scorer")
+    p.add_argument("--device", default="auto", help="device for --model (default: auto)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first image; +1 per image")
+    p.add_argument("--noise-samples", type=int, default=0,
+                   help="noise draws averaged per frame (0: server default)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
+    p.set_defaults(fn=_score)
+
+    p = sub.add_parser("make-tiny-model",
+                       help="write a tiny random-weight SD pipeline for offline tests")
+    p.add_argument("dir", help="output folder")
+    p.add_argument("--resolution", type=int, default=64, help="input pixels per side")
+    p.add_argument("--prediction-type", default="epsilon",
+                   choices=["epsilon", "v_prediction", "sample"])
+    p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
+    p.set_defaults(fn=_make_tiny_model)
+
+    p = sub.add_parser("bench", help="run a benchmark and print its figures")
+    p.add_argument("name", help="batching | overhead | noise-samples | gpu-unet | all")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="benchmark options (see --help)")
+    p.set_defaults(fn=_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return int(args.fn(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""Frozen config dataclasses -> argparse flags, with each field's help text as its --help."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from typing import Any, Literal, TypeVar, get_args, get_origin
+
+C = TypeVar("C")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
+    """One flag per field of the dataclass `cls` (`max_batch` -> `--max-batch`)."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        hint = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        kwargs: dict[str, Any] = {"help": f.metadata.get("help", ""), "default": default}
+        origin = get_origin(hint)
+        if origin in (typing.Union, types.UnionType):  # X | None
+            hint = next(a for a in get_args(hint) if a is not type(None))
+            origin = get_origin(hint)
+        if hint is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif origin is Literal:
+            kwargs["choices"] = list(get_args(hint))
+        elif origin is tuple:
+            args = get_args(hint)
+            kwargs["nargs"] = len(args)
+            kwargs["type"] = args[0]
+            kwargs["metavar"] = tuple(a.__name__.upper() for a in args)
+        elif origin is list:
+            kwargs["nargs"] = "*"
+            kwargs["type"] = get_args(hint)[0]
+        else:
+            kwargs["type"] = hint
+        if kwargs["help"] and "action" not in kwargs:
+            kwargs["help"] += " (default: %(default)s)"
+        parser.add_argument(_flag(f.name), dest=f.name, **kwargs)
+
+
+def from_args(cls: type[C], args: argparse.Namespace) -> C:
+    """Build the dataclass from parsed flags (tuples stay tuples)."""
+    values = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.init and hasattr(args, f.name):
+            v = getattr(args, f.name)
+            values[f.name] = tuple(v) if isinstance(v, list) and "tuple" in str(f.type) else v
+    return cls(**values)

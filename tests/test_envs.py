@@ -1,0 +1,322 @@
+"""Tests of the TADPoLe environments on real MuJoCo (CPU rendering: MUJOCO_GL=egl if unset)."""
+
+from tadpole.actor import rendering
+
+rendering.ensure_gl_backend()  # before anything imports mujoco
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from tadpole.actor import envs, textures  # noqa: E402
+
+PAPER_TASKS = [
+    "humanoid-stand",
+    "humanoid-walk",
+    "humanoid-run",
+    "dog-stand",
+    "dog-walk",
+    "dog-trot",
+    "dog-run",
+    "mw-door-open",
+    "mw-door-close",
+    "mw-drawer-open",
+    "mw-drawer-close",
+    "mw-window-open",
+    "mw-window-close",
+    "mw-coffee-push",
+    "mw-button-press",
+    "mw-soccer",
+    "mw-peg-insert-side",
+    "mw-shelf-place",
+    "mw-lever-pull",
+]
+
+
+def _physics_state(env: envs.TadpoleEnv) -> np.ndarray:
+    """Returns the dm_control physics state (time, qpos, qvel, act) of a dm_control-backed env."""
+    physics = env.sim.env.physics
+    return np.concatenate([[physics.data.time], physics.get_state()])
+
+
+def _rollout(env: envs.TadpoleEnv, seed: int) -> tuple[int, list[bool], list[bool]]:
+    """Runs one episode with random actions; returns agent steps and the done flags."""
+    rng = np.random.default_rng(seed)
+    env.reset()
+    terminated, truncated = [], []
+    while True:
+        _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, env.action_space.shape))
+        terminated.append(term)
+        truncated.append(trunc)
+        if term or trunc:
+            return len(truncated), terminated, truncated
+
+
+# --- pure helpers and the registry -----------------------------------------------------------
+
+
+def test_step_reward_adds_the_bonus_only_on_success() -> None:
+    assert envs.step_reward(1.5, True, 2.0) == 3.5
+    assert envs.step_reward(1.5, 1.0, 2.0) == 3.5
+    assert envs.step_reward(1.5, False, 2.0) == 1.5
+    assert envs.step_reward(-0.25, 0.0, 2.0) == -0.25
+    assert envs.step_reward(1.5, True, 0.0) == 1.5
+
+
+def test_paper_tasks_are_listed_with_their_settings() -> None:
+    names = envs.list_tasks()
+    assert names[: len(PAPER_TASKS)] == PAPER_TASKS
+    assert "cartpole-swingup" in names and "cheetah-run" in names and "walker-walk" in names
+    assert len(names) == len(set(names))
+    for name in PAPER_TASKS:
+        spec = envs.task_spec(name)
+        assert spec.action_repeat == 2
+        if name.startswith("mw-"):
+            assert spec.render_size == (448, 448) and spec.camera == "corner2"
+            assert spec.success_bonus == 2.0 and spec.episode_steps == 400
+            assert spec.task == name[3:] + "-v3"
+        else:
+            assert spec.episode_steps == 300 and spec.success_bonus == 0.0 and spec.camera == 0
+    assert envs.task_spec("humanoid-run").prompt == "a person running"
+    assert envs.task_spec("dog-trot").prompt == "a dog trotting"
+    assert envs.task_spec("mw-soccer").prompt == "pushing a soccer ball into the net"
+    assert envs.task_spec("cheetah-run").prompt == "a cheetah running"
+
+
+def test_unknown_task_name_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="unknown task 'humanoid-fly'") as err:
+        envs.make_env("humanoid-fly")
+    message = str(err.value)
+    assert "humanoid-walk" in message and "mw-door-open" in message
+    assert "cartpole-swingup" in message
+
+
+def test_bad_arguments_are_clear_errors() -> None:
+    with pytest.raises(ValueError, match="render_quality"):
+        envs.make_env("cartpole-swingup", render_quality="ultra")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="action_repeat"):
+        envs.make_env("cartpole-swingup", action_repeat=0)
+    with pytest.raises(ValueError, match="unknown camera 'nope'"):
+        envs.make_env("cartpole-swingup", camera="nope")
+
+
+# --- Humanoid and Dog variants ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["humanoid-walk", "dog-run"])
+def test_episode_is_300_sim_steps_and_150_agent_steps(name: str) -> None:
+    env = envs.make_env(name, render_size=32, render_quality="fast")
+    try:
+        assert env.max_episode_steps == 150
+        steps, terminated, truncated = _rollout(env, seed=0)
+        assert steps == 150 and env.sim_steps == 300
+        assert truncated == [False] * 149 + [True] and not any(terminated)
+        with pytest.raises(RuntimeError, match="reset"):
+            env.step(np.zeros(env.action_space.shape))
+    finally:
+        env.close()
+
+
+def test_action_repeat_changes_agent_steps_not_sim_steps() -> None:
+    env = envs.make_env("humanoid-stand", render_size=32, render_quality="fast", action_repeat=3)
+    try:
+        assert env.max_episode_steps == 100
+        steps, _, _ = _rollout(env, seed=1)
+        assert steps == 100 and env.sim_steps == 300
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("name", ["humanoid-run", "dog-walk"])
+def test_initial_state_is_identical_across_resets_and_seeds(name: str) -> None:
+    a = envs.make_env(name, seed=0, render_size=32, render_quality="fast")
+    b = envs.make_env(name, seed=123, render_size=32, render_quality="fast")
+    try:
+        obs_a, _ = a.reset()
+        state_a = _physics_state(a)
+        nq, nv = a.sim.model.nq, a.sim.model.nv
+        assert not np.any(state_a[1 + nq : 1 + nq + nv])  # at rest: zero velocity
+        for _ in range(5):  # move away from the start, then reset
+            a.step(a.action_space.sample())
+        obs_again, _ = a.reset()
+        obs_b, _ = b.reset()
+        obs_reseeded, _ = b.reset(seed=7)
+        for obs, state in [(obs_again, _physics_state(a)), (obs_reseeded, _physics_state(b))]:
+            np.testing.assert_array_equal(obs, obs_a)
+            np.testing.assert_array_equal(state, state_a)
+        np.testing.assert_array_equal(obs_b, obs_a)
+    finally:
+        a.close()
+        b.close()
+
+
+@pytest.mark.parametrize(
+    ("name", "shape"), [("humanoid-stand", (480, 480, 3)), ("dog-stand", (512, 512, 3))]
+)
+def test_camera_0_frame_has_the_paper_size(name: str, shape: tuple[int, int, int]) -> None:
+    env = envs.make_env(name)  # paper quality, default size
+    try:
+        env.reset()
+        frame = env.render()
+        assert frame.shape == shape and frame.dtype == np.uint8
+        assert env.camera == 0 and frame.std() > 10  # a real picture, not a blank buffer
+    finally:
+        env.close()
+
+
+def test_humanoid_scene_has_grass_below_and_sky_above() -> None:
+    env = envs.make_env("humanoid-walk", render_size=96, render_quality="fast")
+    try:
+        env.reset()
+        frame = env.render().astype(int)  # (96, 96, 3)
+    finally:
+        env.close()
+    r, g, b = np.moveaxis(frame[:12], -1, 0)  # top band: sky
+    assert np.mean((b > r + 40) & (b > g)) > 0.95
+    r, g, b = np.moveaxis(frame[-12:], -1, 0)  # bottom band: grass (the body stands in between)
+    assert np.mean((g > r + 20) & (g > b + 20)) > 0.8
+
+
+def test_gt_reward_is_the_unchanged_suite_reward() -> None:
+    from dm_control.suite import humanoid
+
+    env = envs.make_env("humanoid-walk", render_size=32, render_quality="fast", action_repeat=1)
+    reference = humanoid.Humanoid(move_speed=humanoid._WALK_SPEED, pure_state=False)
+    try:
+        env.reset()
+        rewards = []
+        for _ in range(10):
+            _, reward, _, _, info = env.step(env.action_space.sample())
+            assert info["gt_reward"] == reward
+            assert info["gt_reward"] == pytest.approx(reference.get_reward(env.sim.env.physics))
+            rewards.append(reward)
+        assert "success" not in info and len(set(rewards)) > 1
+    finally:
+        env.close()
+
+
+def test_render_views_stacks_the_requested_cameras() -> None:
+    env = envs.make_env(
+        "humanoid-stand", render_size=(24, 32), render_quality="fast", cameras=["front", 1, "side"]
+    )
+    try:
+        env.reset()
+        views = env.render_views()
+        assert views.shape == (3, 24, 32, 3) and views.dtype == np.uint8
+        np.testing.assert_array_equal(views[0], env.render())
+        assert not np.array_equal(views[0], views[1])
+    finally:
+        env.close()
+
+
+def test_render_quality_fast_turns_off_samples_shadows_and_reflections() -> None:
+    fast = envs.make_env("humanoid-stand", render_size=32, render_quality="fast")
+    paper = envs.make_env("humanoid-stand", render_size=32)
+    try:
+        assert fast.sim.model.vis.quality.offsamples == 0
+        assert fast.sim.model.vis.quality.shadowsize == 0
+        assert not np.any(fast.sim.model.mat_reflectance)
+        assert paper.sim.model.vis.quality.shadowsize == 2048
+        assert paper.sim.model.vis.quality.offsamples > 0
+    finally:
+        fast.close()
+        paper.close()
+
+
+# --- Meta-World ------------------------------------------------------------------------------
+
+
+def test_metaworld_frame_is_the_right_way_up() -> None:
+    env = envs.make_env("mw-door-open", render_size=96, render_quality="fast")
+    try:
+        env.reset()
+        frame = env.render()
+        unflipped = envs.FrameRenderer(env.sim.model, 96, 96, flipped=frozenset())
+        raw = unflipped.render(env.sim.data, env.camera)
+        unflipped.close()
+    finally:
+        env.close()
+    assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8
+    np.testing.assert_array_equal(frame, raw[::-1])
+    # Right way up, the top of the frame is the plain grey backdrop above the floor, and the
+    # bottom is busy (table legs, the robot's pedestal); upside down it is the other way round.
+    assert frame[:10].std(axis=(0, 1)).max() < 2  # one flat colour
+    assert frame[-10:].std(axis=(0, 1)).min() > 20
+
+
+def test_metaworld_episode_success_and_fixed_start_per_seed() -> None:
+    env = envs.make_env("mw-drawer-close", seed=0, render_size=32, render_quality="fast")
+    other = envs.make_env("mw-drawer-close", seed=1, render_size=32, render_quality="fast")
+    try:
+        assert env.max_episode_steps == 200 and env.success_bonus == 2.0
+        assert env.default_prompt == "closing a drawer"
+        first, _ = env.reset()
+        assert first.dtype == np.float32 and first.shape == env.observation_space.shape
+        _, reward, _, _, info = env.step(env.action_space.sample())
+        assert info["success"] in (0.0, 1.0) and info["gt_reward"] == reward
+        steps, terminated, truncated = _rollout(env, seed=2)
+        assert steps == 200 and env.sim_steps == 400 and truncated[-1] and not any(terminated)
+        again, _ = env.reset()
+        np.testing.assert_array_equal(again, first)
+        other_first, _ = other.reset()
+        assert not np.array_equal(other_first, first)  # another seed, another placement
+        reseeded, _ = other.reset(seed=0)
+        np.testing.assert_array_equal(reseeded, first)
+    finally:
+        env.close()
+        other.close()
+
+
+# --- plain dm_control suite tasks ------------------------------------------------------------
+
+
+def test_plain_suite_task_matches_an_unmodified_twin() -> None:
+    from dm_control import suite
+
+    env = envs.make_env("cartpole-swingup", seed=3, render_quality="fast")
+    twin = suite.load("cartpole", "swingup", task_kwargs={"random": 3})
+    try:
+        assert env.max_episode_steps == 500 and env.success_bonus == 0.0
+        obs, _ = env.reset()
+        twin_obs = twin.reset().observation
+        np.testing.assert_allclose(obs, np.concatenate([v.ravel() for v in twin_obs.values()]))
+        for _ in range(20):
+            action = env.action_space.sample()
+            obs, _, _, _, info = env.step(action)
+            twin_reward = sum(twin.step(action).reward for _ in range(2))
+            assert info["gt_reward"] == pytest.approx(twin_reward)
+        frame = env.render()
+        assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
+    finally:
+        env.close()
+        twin.close()
+
+
+# --- textures and the GL backend --------------------------------------------------------------
+
+
+def test_textures_are_green_grass_tiling_seamlessly_and_a_blue_sky(tmp_path) -> None:
+    grass = textures.make_grass(size=128).astype(int)
+    r, g, b = grass.mean(axis=(0, 1))
+    assert g > r + 30 and g > b + 30
+    inner = np.abs(np.diff(grass, axis=1)).mean()
+    seam = np.abs(grass[:, 0] - grass[:, -1]).mean()  # wrapping around is like any other column
+    assert seam < 1.5 * inner
+    sky = textures.make_sky(face=16).astype(int)  # (48, 64, 3)
+    top = sky[0:16, 16:32].reshape(-1, 3)  # the "U" face
+    assert np.all(top[:, 2] > top[:, 0] + 60)
+    assets = textures.texture_assets(tmp_path)
+    assert set(assets) == {textures.GRASS_FILE, textures.SKY_FILE}
+    assert (tmp_path / textures.GRASS_FILE).read_bytes() == assets[textures.GRASS_FILE]
+
+
+def test_gl_backend_keeps_the_users_choice_and_explains_failure(monkeypatch) -> None:
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert rendering.ensure_gl_backend() == "osmesa"
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setattr(rendering, "_chosen", None)
+    monkeypatch.setattr(rendering, "probe_gl_backend", lambda backend: f"no {backend} here")
+    with pytest.warns(RuntimeWarning, match="imported before"):
+        with pytest.raises(RuntimeError) as err:
+            rendering.ensure_gl_backend()
+    message = str(err.value)
+    assert "MUJOCO_GL=egl: no egl here" in message and "MUJOCO_GL=osmesa" in message
+    assert "libosmesa6" in message and "libegl1" in message
