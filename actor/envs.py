@@ -14,6 +14,7 @@ pose, and a front camera that tracks the body as camera 0. Their reward function
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -274,6 +275,7 @@ def _dog_xml(xml: str | bytes) -> bytes:
     return etree.tostring(root)
 
 
+@functools.cache
 def _fixed_pose_humanoid_cls() -> type:
     """Returns the suite Humanoid task with its joint randomisation removed."""
     from dm_control.suite import base, humanoid
@@ -282,14 +284,15 @@ def _fixed_pose_humanoid_cls() -> type:
         """Humanoid task that starts every episode from the model's default pose, at rest."""
 
         def initialize_episode(self, physics: Any) -> None:
-            """Keeps the reset pose (qpos0, zero velocity): no joint randomisation."""
+            """Keeps the reset pose (qpos0: upright, feet 0.24 m up, at rest): no randomisation."""
             base.Task.initialize_episode(self, physics)
 
     return FixedPoseHumanoid
 
 
+@functools.cache
 def _fixed_start_dog_cls(parent: type) -> type:
-    """Returns the suite dog task ``parent`` with a fixed heading, no velocity, zero muscles."""
+    """Returns the suite dog task ``parent`` with a fixed heading, at rest, muscles relaxed."""
 
     class FixedStartDog(parent):  # type: ignore[valid-type, misc]
         """Dog task with a fixed start: fixed azimuth, zero root velocity, mean activation."""
@@ -362,7 +365,7 @@ class SimStep(NamedTuple):
 
 
 class Sim(Protocol):
-    """A simulator the TADPoLe env drives: one control step at a time, in its native actions."""
+    """A simulator the TADPoLe env drives: one control step at a time, actions in [-1, 1]."""
 
     model: mujoco.MjModel  # for rendering
     data: mujoco.MjData  # for rendering
@@ -592,7 +595,6 @@ class TadpoleEnv(gym.Env[np.ndarray, np.ndarray]):
             "render_modes": ["rgb_array"],
             "render_fps": round(1.0 / (sim.dt * task_spec.action_repeat)),
         }
-        self._seed = seed
         self._sim_steps = 0
         self._needs_reset = True
 

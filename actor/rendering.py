@@ -24,12 +24,21 @@ DEFAULT_CANDIDATES: tuple[GLBackend, ...] = ("egl", "osmesa")
 PROBE_TIMEOUT_S = 60.0
 
 # Renders one 8x8 frame of a one-geom model: proves the backend works end to end, driver included.
-_PROBE_SCRIPT = """
-import mujoco
-model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
-with mujoco.Renderer(model, 8, 8) as renderer:
+_PROBE_FAILED = "tadpole-gl-probe-failed: "
+_PROBE_SCRIPT = f"""
+import sys
+try:
+    import mujoco
+    xml = "<mujoco><worldbody><geom size='1'/></worldbody></mujoco>"
+    model = mujoco.MjModel.from_xml_string(xml)
+    renderer = mujoco.Renderer(model, 8, 8)
     renderer.update_scene(mujoco.MjData(model))
     renderer.render()
+    renderer.close()
+except Exception as e:
+    reason = type(e).__name__ + ": " + " ".join(str(e).split())
+    print("{_PROBE_FAILED}" + reason, file=sys.stderr)
+    sys.exit(1)
 """
 
 _FIX_HINT = (
@@ -45,8 +54,7 @@ _chosen: str | None = None
 
 def probe_gl_backend(backend: str, timeout_s: float = PROBE_TIMEOUT_S) -> str | None:
     """Renders a frame with ``MUJOCO_GL=backend`` in a child process; None if it works, else why."""
-    env = dict(os.environ, MUJOCO_GL=backend)
-    env.pop("PYOPENGL_PLATFORM", None)  # mujoco sets it to match the backend
+    env = dict(os.environ, MUJOCO_GL=backend)  # a PYOPENGL_PLATFORM of the user's must match
     try:
         proc = subprocess.run(
             [sys.executable, "-c", _PROBE_SCRIPT],
@@ -60,8 +68,12 @@ def probe_gl_backend(backend: str, timeout_s: float = PROBE_TIMEOUT_S) -> str | 
         return f"probe timed out after {timeout_s:.0f} s"
     if proc.returncode == 0:
         return None
-    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
-    return lines[-1] if lines else f"probe exited with status {proc.returncode}"
+    for line in proc.stderr.splitlines():
+        if line.startswith(_PROBE_FAILED):
+            return line[len(_PROBE_FAILED) :]
+    if proc.returncode < 0:
+        return f"probe crashed with signal {-proc.returncode}"
+    return f"probe exited with status {proc.returncode}"
 
 
 def ensure_gl_backend(candidates: Sequence[str] = DEFAULT_CANDIDATES) -> str:

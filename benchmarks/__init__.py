@@ -1,1 +1,28 @@
-"""Benchmarks that print figures (`tadpole bench ...`); they are not timed tests."""
+"""Benchmarks that print figures (`tadpole bench NAME`). They are not timed tests.
+
+Ratios are measured side by side in one run, since the machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+BENCHMARKS = {
+    "batching": "tadpole.benchmarks.batching",
+    "overhead": "tadpole.benchmarks.overhead",
+    "noise-samples": "tadpole.benchmarks.noise_samples",
+    "gpu-unet": "tadpole.benchmarks.gpu_unet",
+}
+
+
+def run(name: str, argv: list[str]) -> int:
+    """Run one benchmark (or `all` of the CPU ones) with its own argv."""
+    names = [n for n in BENCHMARKS if n != "gpu-unet"] if name == "all" else [name]
+    for n in names:
+        if n not in BENCHMARKS:
+            raise SystemExit(f"unknown benchmark {n!r}; choose from {', '.join(BENCHMARKS)}, all")
+        module = importlib.import_module(BENCHMARKS[n])
+        code = module.main(argv if name != "all" else [])
+        if code:
+            return code
+    return 0

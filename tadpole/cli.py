@@ -23,8 +23,10 @@ def _serve(args: argparse.Namespace) -> int:
     what = config.model if config.scorer == "diffusion" else "mock"
     print(f"tadpole serve: listening on {config.host}:{port}; loading {config.scorer} "
           f"scorer ({what})", flush=True)
-    if config.port_file:
-        Path(config.port_file).write_text(f"{port}\n")
+    if config.port_file:  # written atomically: readers never see a partial file
+        tmp = Path(f"{config.port_file}.tmp")
+        tmp.write_text(f"{port}\n")
+        tmp.replace(config.port_file)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -67,13 +69,24 @@ def _score(args: argparse.Namespace) -> int:
     images = [_load_image(p) for p in args.images]
     seeds = [args.seed + i for i in range(len(images))]
     if args.server:
+        import grpc
+
         from tadpole.client import RewardClient
 
         with RewardClient(args.server, timeout_s=args.timeout) as client:
-            results = [
-                client.score(im, args.prompt, [s], noise_samples=args.noise_samples)
-                for im, s in zip(images, seeds, strict=True)
-            ]
+            try:
+                client.wait_ready(args.timeout)
+                results = [
+                    client.score(im, args.prompt, [s], noise_samples=args.noise_samples)
+                    for im, s in zip(images, seeds, strict=True)
+                ]
+            except TimeoutError as e:
+                print(f"tadpole score: {args.server}: {e}", file=sys.stderr)
+                return 1
+            except grpc.RpcError as e:
+                print(f"tadpole score: {args.server} answered {e.code().name}: {e.details()}",
+                      file=sys.stderr)
+                return 1
         rows = [(r.rewards[0], r.align[0], r.rec[0]) for r in results]
     else:
         from tadpole.server.models import ModelNotFoundError, offline

@@ -1,9 +1,12 @@
 """Tests of the TADPoLe environments on real MuJoCo (CPU rendering: MUJOCO_GL=egl if unset)."""
 
+import warnings
+
 from tadpole.actor import rendering
 
 rendering.ensure_gl_backend()  # before anything imports mujoco
 
+import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from tadpole.actor import envs, textures  # noqa: E402
@@ -158,6 +161,8 @@ def test_camera_0_frame_has_the_paper_size(name: str, shape: tuple[int, int, int
         frame = env.render()
         assert frame.shape == shape and frame.dtype == np.uint8
         assert env.camera == 0 and frame.std() > 10  # a real picture, not a blank buffer
+        camera_0 = mujoco.mj_id2name(env.sim.model, mujoco.mjtObj.mjOBJ_CAMERA, 0)
+        assert camera_0 == ("front" if name.startswith("humanoid") else "y-axis")
     finally:
         env.close()
 
@@ -288,6 +293,19 @@ def test_plain_suite_task_matches_an_unmodified_twin() -> None:
     finally:
         env.close()
         twin.close()
+
+
+@pytest.mark.parametrize("name", ["humanoid-stand", "mw-button-press", "cheetah-run"])
+def test_gymnasium_env_checker_passes(name: str) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = envs.make_env(name, render_size=16, render_quality="fast")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # unbounded state Box; no registered spec
+            check_env(env, skip_render_check=False)
+    finally:
+        env.close()
 
 
 # --- textures and the GL backend --------------------------------------------------------------

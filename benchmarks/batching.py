@@ -1,0 +1,55 @@
+"""Batching gain: C concurrent clients sending single frames to a mock server with a simulated
+per-batch latency (a GPU forward pass stand-in), with dynamic batching against --max-batch 1.
+
+    tadpole bench batching [--clients 16] [--latency-ms 20] [--seconds 5] [--size 64]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from tadpole.benchmarks.common import closed_loop, served
+
+
+def measure(
+    max_batch: int, clients: int, latency_ms: float, seconds: float, size: int, delay_ms: float
+) -> float:
+    """Frames/s for `clients` closed-loop clients against one server."""
+    from tadpole.client import RewardClient
+
+    frame = np.random.default_rng(0).integers(0, 256, (size, size, 3), dtype=np.uint8)
+    args = ["--scorer", "mock", "--mock-latency-ms", str(latency_ms),
+            "--max-batch", str(max_batch), "--max-delay-ms", str(delay_ms)]
+    with served(*args) as address:
+        pool = [RewardClient(address) for _ in range(clients)]
+        try:
+            for c in pool:  # connect and warm every channel
+                c.score(frame, "a person standing", [0])
+            return closed_loop(
+                clients, seconds, lambda i: len(pool[i].score(frame, "a person standing").rewards)
+            )
+        finally:
+            for c in pool:
+                c.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="tadpole bench batching", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--clients", type=int, default=16)
+    p.add_argument("--latency-ms", type=float, default=20.0)
+    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument("--size", type=int, default=64, help="frame side in pixels")
+    p.add_argument("--max-batch", type=int, default=32)
+    p.add_argument("--max-delay-ms", type=float, default=5.0)
+    a = p.parse_args(argv)
+    unbatched = measure(1, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms)
+    batched = measure(a.max_batch, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms)
+    print(f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
+          f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms")
+    print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
+    print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
+    print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")
+    return 0
