@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-
 from tadpole.benchmarks.common import closed_loop, served
 
 
@@ -20,8 +19,16 @@ def measure(
     from tadpole.client import RewardClient
 
     frame = np.random.default_rng(0).integers(0, 256, (size, size, 3), dtype=np.uint8)
-    args = ["--scorer", "mock", "--mock-latency-ms", str(latency_ms),
-            "--max-batch", str(max_batch), "--max-delay-ms", str(delay_ms)]
+    args = [
+        "--scorer",
+        "mock",
+        "--mock-latency-ms",
+        str(latency_ms),
+        "--max-batch",
+        str(max_batch),
+        "--max-delay-ms",
+        str(delay_ms),
+    ]
     with served(*args) as address:
         pool = [RewardClient(address) for _ in range(clients)]
         try:
@@ -36,8 +43,11 @@ def measure(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tadpole bench batching", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="tadpole bench batching",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--latency-ms", type=float, default=20.0)
     p.add_argument("--seconds", type=float, default=5.0)
@@ -47,8 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     unbatched = measure(1, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms)
     batched = measure(a.max_batch, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms)
-    print(f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
-          f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms")
+    print(
+        f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
+        f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms"
+    )
     print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
     print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
     print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")

@@ -20,8 +20,17 @@ def served(*args: str, ready_timeout: float = 120.0) -> Iterator[str]:
     with tempfile.TemporaryDirectory() as tmp:
         port_file = Path(tmp) / "port"
         proc = subprocess.Popen(
-            [sys.executable, "-m", "tadpole", "serve", "--port", "0", "--port-file",
-             str(port_file), *args],
+            [
+                sys.executable,
+                "-m",
+                "tadpole",
+                "serve",
+                "--port",
+                "0",
+                "--port-file",
+                str(port_file),
+                *args,
+            ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -30,7 +39,9 @@ def served(*args: str, ready_timeout: float = 120.0) -> Iterator[str]:
             until = time.monotonic() + ready_timeout
             while not port_file.exists():
                 if proc.poll() is not None or time.monotonic() > until:
-                    raise RuntimeError(f"tadpole serve failed: {proc.stderr.read() if proc.stderr else ''}")
+                    raise RuntimeError(
+                        f"tadpole serve failed: {proc.stderr.read() if proc.stderr else ''}"
+                    )
                 time.sleep(0.05)
             address = f"127.0.0.1:{int(port_file.read_text())}"
             with RewardClient(address) as client:

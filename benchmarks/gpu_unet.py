@@ -30,8 +30,11 @@ def sd21_base_unet():
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tadpole bench gpu-unet", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="tadpole bench gpu-unet",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--out", help="also write the figures as JSON here")
@@ -59,10 +62,18 @@ def main(argv: list[str] | None = None) -> int:
                     unet(x, t, encoder_hidden_states=ctx)
                 torch.cuda.synchronize()
             ms = (time.perf_counter() - started) / a.iters * 1000
-            rows.append({"dtype": str(dtype).removeprefix("torch."), "batch": b,
-                         "ms_per_pass": ms, "frames_per_s": b / ms * 1000})
-            print(f"  {rows[-1]['dtype']:8s} batch {b:3d}: {ms:7.2f} ms/pass  "
-                  f"{rows[-1]['frames_per_s']:8.1f} frames/s")
+            rows.append(
+                {
+                    "dtype": str(dtype).removeprefix("torch."),
+                    "batch": b,
+                    "ms_per_pass": ms,
+                    "frames_per_s": b / ms * 1000,
+                }
+            )
+            print(
+                f"  {rows[-1]['dtype']:8s} batch {b:3d}: {ms:7.2f} ms/pass  "
+                f"{rows[-1]['frames_per_s']:8.1f} frames/s"
+            )
     if a.out:
         with open(a.out, "w") as f:
             json.dump({"device": torch.cuda.get_device_name(), "rows": rows}, f, indent=2)

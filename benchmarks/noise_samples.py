@@ -14,8 +14,11 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tadpole bench noise-samples", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="tadpole bench noise-samples",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--seeds", type=int, default=64)
     p.add_argument("--model", help="diffusers folder (default: a fresh tiny model)")
     a = p.parse_args(argv)
@@ -36,7 +39,9 @@ def main(argv: list[str] | None = None) -> int:
             terms = scorer.score([ScoreJob(frames, "a person standing", seeds, noise_samples=k)])[0]
             took = time.perf_counter() - started
             stds[k] = float(terms.reward.std())
-            print(f"  K={k}: reward mean {terms.reward.mean():.4f}  std {stds[k]:.4f}  "
-                  f"({a.seeds / took:.1f} frames/s)")
+            print(
+                f"  K={k}: reward mean {terms.reward.mean():.4f}  std {stds[k]:.4f}  "
+                f"({a.seeds / took:.1f} frames/s)"
+            )
     print(f"  std ratio K=4/K=1: {stds[4] / stds[1]:.3f} (1/sqrt(4) = 0.5 for independent draws)")
     return 0

@@ -15,8 +15,11 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="tadpole bench overhead", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="tadpole bench overhead",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--calls", type=int, default=10, help="batches per timed round")
@@ -25,10 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
 
     from tadpole.benchmarks.common import served
-    from tadpole.client import RewardClient
     from tadpole.server.diffusion import DiffusionScorer
     from tadpole.server.scorer import ScoreJob
     from tadpole.server.tiny import make_tiny_model
+
+    from tadpole.client import RewardClient
 
     with tempfile.TemporaryDirectory() as tmp:
         model = a.model or str(make_tiny_model(f"{tmp}/tiny"))
@@ -41,8 +45,9 @@ def main(argv: list[str] | None = None) -> int:
         def local() -> None:
             scorer.score([ScoreJob(frames, "a person standing", seeds)])
 
-        with served("--scorer", "diffusion", "--model", model,
-                    "--max-batch", str(a.batch)) as address:
+        with served(
+            "--scorer", "diffusion", "--model", model, "--max-batch", str(a.batch)
+        ) as address:
             client = RewardClient(address)
 
             def remote() -> None:
@@ -58,8 +63,10 @@ def main(argv: list[str] | None = None) -> int:
                     rates[name].append(a.calls * a.batch / (time.perf_counter() - started))
             client.close()
     med = {k: statistics.median(v) for k, v in rates.items()}
-    print(f"service overhead: tiny model ({scorer.info.resolution}px, {scorer.info.device}), "
-          f"batches of {a.batch} {a.size}x{a.size} frames, median of {a.rounds} rounds")
+    print(
+        f"service overhead: tiny model ({scorer.info.resolution}px, {scorer.info.device}), "
+        f"batches of {a.batch} {a.size}x{a.size} frames, median of {a.rounds} rounds"
+    )
     print(f"  in-process: {med['in-process']:8.1f} frames/s")
     print(f"  gRPC:       {med['gRPC']:8.1f} frames/s")
     print(f"  ratio:      {med['gRPC'] / med['in-process']:8.3f} (target >= 0.9)")

@@ -2,10 +2,11 @@
 
 Requests queue up; one worker thread takes the first, waits up to `max_delay_s` (counted from
 when that first request was queued) for more, up to `max_batch` units, and calls the batched
-function once. The queue is bounded (`QueueFull` when it is full), expired requests are
-dropped before they are computed, and a batch that fails is retried request by request so one
-bad request cannot spoil the others. Results come back as `concurrent.futures.Future`s, which
-thread-pool servers wait on and asyncio servers wrap.
+function once. With `idle_s` set, a batch also closes once no new request has arrived for that
+long, so a lone request waits only `idle_s`. The queue is bounded (`QueueFull` when it is
+full), expired requests are dropped before they are computed, and a batch that fails is
+retried request by request so one bad request cannot spoil the others. Results come back as
+`concurrent.futures.Future`s, which thread-pool servers wait on and asyncio servers wrap.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ class DynamicBatcher(Generic[T, R]):
         max_batch: int,
         max_delay_s: float,
         max_queue: int,
+        idle_s: float | None = None,
         name: str = "batcher",
         on_batch: Callable[[int, int, float], None] | None = None,
     ):
@@ -76,6 +78,7 @@ class DynamicBatcher(Generic[T, R]):
         self.max_batch = max_batch
         self.max_delay_s = max_delay_s
         self.max_queue = max_queue
+        self.idle_s = idle_s
         self.on_batch = on_batch
         self.stats = BatcherStats()
         self._queue: deque[_Pending[T, R]] = deque()
@@ -90,7 +93,10 @@ class DynamicBatcher(Generic[T, R]):
         return len(self._queue)
 
     def submit(self, payload: T, size: int = 1, deadline: float | None = None) -> Future[R]:
-        """Queue one payload of `size` units; `deadline` is a time.monotonic() instant."""
+        """Queue one payload of `size` units; `deadline` is a time.monotonic() instant.
+
+        Raises QueueFull when `max_queue` requests are waiting.
+        """
         pending: _Pending[T, R] = _Pending(payload, size, deadline, time.monotonic())
         with self._cond:
             if self._closed:
@@ -124,9 +130,16 @@ class DynamicBatcher(Generic[T, R]):
             first = self._queue.popleft()
             batch, units = [first], first.size
             until = first.queued_at + self.max_delay_s
+            # Idle time counts from the later of the last arrival and the start of gathering.
+            last_arrival = max(
+                self._queue[-1].queued_at if self._queue else 0.0, first.queued_at, time.monotonic()
+            )
             while units < self.max_batch:
                 if not self._queue:
-                    remaining = until - time.monotonic()
+                    close_at = until
+                    if self.idle_s is not None:
+                        close_at = min(until, last_arrival + self.idle_s)
+                    remaining = close_at - time.monotonic()
                     if remaining <= 0 or self._closed:
                         break
                     self._cond.wait(remaining)
@@ -134,6 +147,7 @@ class DynamicBatcher(Generic[T, R]):
                 if units + self._queue[0].size > self.max_batch:
                     break
                 nxt = self._queue.popleft()
+                last_arrival = max(last_arrival, nxt.queued_at)
                 batch.append(nxt)
                 units += nxt.size
             return batch

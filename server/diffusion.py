@@ -17,7 +17,6 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
-
 from tadpole.server.invariant import make_batch_invariant
 from tadpole.server.models import DType, resolve_device, resolve_dtype, resolve_model_dir
 from tadpole.server.reward import PredictionType, align_rec, to_epsilon
@@ -34,12 +33,17 @@ def frames_to_pixels(
     frames: np.ndarray, resolution: int, device: torch.device, dtype: torch.dtype
 ) -> torch.Tensor:
     """(N, H, W, 3) uint8 -> (N, 3, R, R) in [-1, 1], resized bilinearly to R = resolution."""
-    x = torch.from_numpy(np.require(frames, requirements=["C", "W"])).to(device)  # (N, H, W, 3) uint8
+    x = torch.from_numpy(np.require(frames, requirements=["C", "W"])).to(
+        device
+    )  # (N, H, W, 3) uint8
     x = x.permute(0, 3, 1, 2).float() / 255.0  # (N, 3, H, W) in [0, 1]
     if x.shape[-2:] != (resolution, resolution):
         shrink = x.shape[-2] > resolution or x.shape[-1] > resolution
         x = F.interpolate(
-            x, size=(resolution, resolution), mode="bilinear", align_corners=False,
+            x,
+            size=(resolution, resolution),
+            mode="bilinear",
+            align_corners=False,
             antialias=shrink,
         )
     return (x * 2.0 - 1.0).clamp(-1.0, 1.0).to(dtype).contiguous()  # NCHW memory layout
@@ -110,14 +114,16 @@ class DiffusionScorer:
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
         self.vae_sample = vae_sample
-        path = resolve_model_dir(model, required=("unet", "vae", "text_encoder", "tokenizer",
-                                                  "scheduler"))
+        path = resolve_model_dir(
+            model, required=("unet", "vae", "text_encoder", "tokenizer", "scheduler")
+        )
         load = {"local_files_only": True, "torch_dtype": self.dtype}
         self.unet = UNet2DConditionModel.from_pretrained(path, subfolder="unet", **load)
         self.vae = AutoencoderKL.from_pretrained(path, subfolder="vae", **load)
         text_encoder = CLIPTextModel.from_pretrained(path, subfolder="text_encoder", **load)
-        tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer",
-                                                  local_files_only=True)
+        tokenizer = CLIPTokenizer.from_pretrained(
+            path, subfolder="tokenizer", local_files_only=True
+        )
         self.scheduler = _load_scheduler(path)
         for module in (self.unet, self.vae, text_encoder):
             module.requires_grad_(False).eval().to(self.device)
@@ -204,8 +210,7 @@ def _load_scheduler(path):
     """The model's own noise scheduler, by the class its config names."""
     import diffusers
 
-    config = diffusers.DDPMScheduler.load_config(path, subfolder="scheduler",
-                                                 local_files_only=True)
+    config = diffusers.DDPMScheduler.load_config(path, subfolder="scheduler", local_files_only=True)
     cls = getattr(diffusers, config.get("_class_name", "DDPMScheduler"), None)
     if cls is None or not hasattr(cls, "add_noise"):
         raise ValueError(f"unsupported scheduler {config.get('_class_name')!r} in {path}")

@@ -46,7 +46,7 @@ class BatchInvariantLinear(torch.nn.Linear):
 
 def make_batch_invariant(model: torch.nn.Module) -> torch.nn.Module:
     """Switch a diffusers model, in place, to batch-invariant CPU execution."""
-    model.to(memory_format=torch.channels_last)
+    model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     for m in model.modules():
         if type(m) is torch.nn.GroupNorm:
             m.__class__ = BatchInvariantGroupNorm

@@ -16,7 +16,6 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
-
 from tadpole.server.reward import align_rec
 from tadpole.server.scorer import FrameTerms, ScoreJob, ScorerInfo, draw_batch_noise, split_terms
 
@@ -39,7 +38,9 @@ def prompt_pattern(prompt: str) -> torch.Tensor:
 
 def frame_latents(frames: np.ndarray) -> torch.Tensor:
     """(N, H, W, 3) uint8 -> (N, 4, 8, 8) in [-1, 1]: RGB pooled to 8 x 8, plus luminance."""
-    x = torch.from_numpy(np.require(frames, requirements=["C", "W"])).permute(0, 3, 1, 2).float()  # (N,3,H,W)
+    x = (
+        torch.from_numpy(np.require(frames, requirements=["C", "W"])).permute(0, 3, 1, 2).float()
+    )  # (N,3,H,W)
     x = F.adaptive_avg_pool2d(x / 127.5 - 1.0, MOCK_LATENT[1:])  # (N, 3, 8, 8)
     return torch.cat([x, x.mean(dim=1, keepdim=True)], dim=1)  # (N, 4, 8, 8)
 

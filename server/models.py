@@ -87,7 +87,13 @@ def resolve_model_dir(model: str, *, required: tuple[str, ...] = ("model_index.j
 
 
 def offline() -> None:
-    """Make Hugging Face libraries refuse the network for the rest of this process."""
+    """Make Hugging Face libraries refuse the network for the rest of this process, and quiet.
+
+    Called once at process entry points, before any Hugging Face import.
+    """
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    os.environ.setdefault("DIFFUSERS_VERBOSITY", "error")

@@ -45,7 +45,7 @@ def _per_sample_mean(x: torch.Tensor) -> torch.Tensor:
 def align_rec(
     noise: torch.Tensor, eps_uncond: torch.Tensor, eps_cond: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-sample (align, rec) from the source noise and the two noise predictions, each (B, ...)."""
+    """Per-sample (align, rec) from the source noise and both noise predictions, each (B, ...)."""
     if not (noise.shape == eps_uncond.shape == eps_cond.shape):
         raise ValueError(
             f"shapes differ: noise {tuple(noise.shape)}, eps_uncond {tuple(eps_uncond.shape)}, "

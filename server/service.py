@@ -19,12 +19,12 @@ from typing import Literal
 import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-
-import tadpole
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import Defaults, InvalidRequest, Limits, parse_score_request
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, FrameTerms, ScoreJob, Scorer
+
+import tadpole
 
 log = logging.getLogger("tadpole.server")
 
@@ -52,6 +52,12 @@ class ServeConfig:
     )
     max_delay_ms: float = field(
         default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
+    )
+    idle_ms: float | None = field(
+        default=None,
+        metadata={
+            "help": "also close a batch once no request arrived for this long (off if unset)"
+        },
     )
     max_queue: int = field(
         default=1024, metadata={"help": "queued requests before RESOURCE_EXHAUSTED"}
@@ -119,6 +125,7 @@ class ScoringCore:
             max_batch=config.max_batch,
             max_delay_s=config.max_delay_ms / 1000.0,
             max_queue=config.max_queue,
+            idle_s=None if config.idle_ms is None else config.idle_ms / 1000.0,
             name="tadpole-batcher",
         )
 

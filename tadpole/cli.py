@@ -21,8 +21,11 @@ def _serve(args: argparse.Namespace) -> int:
     server = RewardServer(config)
     port = server.start()
     what = config.model if config.scorer == "diffusion" else "mock"
-    print(f"tadpole serve: listening on {config.host}:{port}; loading {config.scorer} "
-          f"scorer ({what})", flush=True)
+    print(
+        f"tadpole serve: listening on {config.host}:{port}; loading {config.scorer} "
+        f"scorer ({what})",
+        flush=True,
+    )
     if config.port_file:  # written atomically: readers never see a partial file
         tmp = Path(f"{config.port_file}.tmp")
         tmp.write_text(f"{port}\n")
@@ -37,14 +40,16 @@ def _serve(args: argparse.Namespace) -> int:
         server.stop(0)
         return 2
     except Exception as e:
-        print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}",
-              file=sys.stderr)
+        print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
         server.stop(0)
         return 1
     info = core.scorer.info
-    print(f"tadpole serve: SERVING {info.kind} scorer on {info.device} ({info.dtype}, "
-          f"{info.resolution}px, {info.prediction_type}); max batch {config.max_batch}, "
-          f"max delay {config.max_delay_ms} ms", flush=True)
+    print(
+        f"tadpole serve: SERVING {info.kind} scorer on {info.device} ({info.dtype}, "
+        f"{info.resolution}px, {info.prediction_type}); max batch {config.max_batch}, "
+        f"max delay {config.max_delay_ms} ms",
+        flush=True,
+    )
     stop.wait()
     print("tadpole serve: shutting down", flush=True)
     server.stop(grace=2.0)
@@ -63,8 +68,10 @@ def _score(args: argparse.Namespace) -> int:
     import numpy as np
 
     if sum(x is not None for x in (args.server, args.model)) + (args.scorer == "mock") != 1:
-        print("tadpole score: give exactly one of --server HOST:PORT, --model DIR or "
-              "--scorer mock", file=sys.stderr)
+        print(
+            "tadpole score: give exactly one of --server HOST:PORT, --model DIR or --scorer mock",
+            file=sys.stderr,
+        )
         return 2
     images = [_load_image(p) for p in args.images]
     seeds = [args.seed + i for i in range(len(images))]
@@ -84,8 +91,10 @@ def _score(args: argparse.Namespace) -> int:
                 print(f"tadpole score: {args.server}: {e}", file=sys.stderr)
                 return 1
             except grpc.RpcError as e:
-                print(f"tadpole score: {args.server} answered {e.code().name}: {e.details()}",
-                      file=sys.stderr)
+                print(
+                    f"tadpole score: {args.server} answered {e.code().name}: {e.details()}",
+                    file=sys.stderr,
+                )
                 return 1
         rows = [(r.rewards[0], r.align[0], r.rec[0]) for r in results]
     else:
@@ -99,8 +108,12 @@ def _score(args: argparse.Namespace) -> int:
             print(f"tadpole score: {e}", file=sys.stderr)
             return 2
         jobs = [
-            ScoreJob(im[None], args.prompt, np.array([s], np.uint64),
-                     noise_samples=max(1, args.noise_samples))
+            ScoreJob(
+                im[None],
+                args.prompt,
+                np.array([s], np.uint64),
+                noise_samples=max(1, args.noise_samples),
+            )
             for im, s in zip(images, seeds, strict=True)
         ]
         terms = scorer.score(jobs)
@@ -121,12 +134,17 @@ def _local_scorer(args: argparse.Namespace):
 
 
 def _make_tiny_model(args: argparse.Namespace) -> int:
+    from tadpole.server.models import offline
     from tadpole.server.tiny import make_tiny_model
 
-    out = make_tiny_model(args.dir, resolution=args.resolution,
-                          prediction_type=args.prediction_type, seed=args.seed)
-    print(f"wrote a tiny random-weight SD pipeline ({args.resolution}px, "
-          f"{args.prediction_type}) to {out}")
+    offline()
+    out = make_tiny_model(
+        args.dir, resolution=args.resolution, prediction_type=args.prediction_type, seed=args.seed
+    )
+    print(
+        f"wrote a tiny random-weight SD pipeline ({args.resolution}px, "
+        f"{args.prediction_type}) to {out}"
+    )
     return 0
 
 
@@ -145,8 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="WARNING", help="Python logging level")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("serve", help="run the gRPC reward server",
-                       description=ServeConfig.__doc__)
+    p = sub.add_parser("serve", help="run the gRPC reward server", description=ServeConfig.__doc__)
     add_arguments(p, ServeConfig)
     p.set_defaults(fn=_serve)
 
@@ -158,17 +175,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scorer", choices=["mock"], help="score in-process with the mock scorer")
     p.add_argument("--device", default="auto", help="device for --model (default: auto)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first image; +1 per image")
-    p.add_argument("--noise-samples", type=int, default=0,
-                   help="noise draws averaged per frame (0: server default)")
+    p.add_argument(
+        "--noise-samples",
+        type=int,
+        default=0,
+        help="noise draws averaged per frame (0: server default)",
+    )
     p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
     p.set_defaults(fn=_score)
 
-    p = sub.add_parser("make-tiny-model",
-                       help="write a tiny random-weight SD pipeline for offline tests")
+    p = sub.add_parser(
+        "make-tiny-model", help="write a tiny random-weight SD pipeline for offline tests"
+    )
     p.add_argument("dir", help="output folder")
     p.add_argument("--resolution", type=int, default=64, help="input pixels per side")
-    p.add_argument("--prediction-type", default="epsilon",
-                   choices=["epsilon", "v_prediction", "sample"])
+    p.add_argument(
+        "--prediction-type", default="epsilon", choices=["epsilon", "v_prediction", "sample"]
+    )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.set_defaults(fn=_make_tiny_model)
 
@@ -181,8 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(),
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
     return int(args.fn(args) or 0)
 
 

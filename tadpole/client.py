@@ -152,8 +152,9 @@ class RewardClient:
         """Frames per request that respect the server's limits and the message size."""
         if self._limits is None:
             self._limits = self.info().limits
-        by_size = max(1, (min(self.max_message_bytes, self._limits.max_message_bytes) - 4096)
-                      // frame_bytes)
+        by_size = max(
+            1, (min(self.max_message_bytes, self._limits.max_message_bytes) - 4096) // frame_bytes
+        )
         return int(min(self._limits.max_request_frames or by_size, by_size))
 
     def score(

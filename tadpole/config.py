@@ -22,7 +22,12 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
         if not f.init:
             continue
         hint = hints[f.name]
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        if f.default is not dataclasses.MISSING:
+            default: Any = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
         kwargs: dict[str, Any] = {"help": f.metadata.get("help", ""), "default": default}
         origin = get_origin(hint)
         if origin in (typing.Union, types.UnionType):  # X | None

@@ -38,7 +38,7 @@ def encode_frames(frames: np.ndarray) -> tuple[bytes, list[int]]:
 def decode_frames(
     data: bytes, shape: Sequence[int], *, max_frames: int, max_side: int
 ) -> np.ndarray:
-    """Raw bytes + shape -> a writable (N, H, W, 3) uint8 array, or WireError saying what's wrong."""
+    """Raw bytes + shape -> a writable (N, H, W, 3) uint8 array, or WireError saying why not."""
     shape = [int(d) for d in shape]
     if len(shape) != 4:
         raise WireError(f"shape must be (N, H, W, 3), got {len(shape)} dimensions: {shape}")

@@ -52,7 +52,9 @@ def test_make_tiny_model_then_score_in_process(tmp_path, images):
     out = run("make-tiny-model", str(tmp_path / "tiny"))
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "tiny" / "model_index.json").exists()
-    scored = run("score", "--prompt", "a person standing", *images, "--model", str(tmp_path / "tiny"))
+    scored = run(
+        "score", "--prompt", "a person standing", *images, "--model", str(tmp_path / "tiny")
+    )
     assert scored.returncode == 0, scored.stderr
     lines = scored.stdout.strip().splitlines()
     assert [line.split("\t")[0] for line in lines] == images
@@ -82,7 +84,10 @@ def test_serve_with_a_missing_model_exits_with_a_clear_error(tmp_path):
     env = {**os.environ, "HF_HUB_CACHE": str(tmp_path / "empty-cache")}
     proc = subprocess.run(
         [*TADPOLE, "serve", "--port", "0", "--scorer", "diffusion", "--model", "org/absent"],
-        capture_output=True, text=True, timeout=60, env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
     )
     assert proc.returncode == 2
     assert "org/absent" in proc.stderr and "hf download" in proc.stderr

@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-
 from tadpole.server.reward import align_rec, combine, symlog, to_epsilon
 
 
@@ -42,9 +41,7 @@ def test_combine_golden_values():
         [0.0, math.log1p(2.0) - math.log1p(2.0), math.log1p(20.0) + math.log1p(1.0)]
     )
     torch.testing.assert_close(combine(align, rec), expected)
-    torch.testing.assert_close(
-        combine(align, rec, w_align=1.0, w_rec=0.0), symlog(align)
-    )
+    torch.testing.assert_close(combine(align, rec, w_align=1.0, w_rec=0.0), symlog(align))
 
 
 def test_means_are_per_sample_over_every_other_dim():

@@ -1,0 +1,50 @@
+# The handful of commands a contributor needs. `make help` lists them.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: help setup demo test test-all lint format typecheck protos bench clean
+
+help:
+	@echo "make setup      create .venv and install tadpole with every extra (CPU torch 2.13.0)"
+	@echo "make demo       setup, build the tiny model, serve it over gRPC and score a frame"
+	@echo "make test       setup, then run the test suite (CPU, no weights, no network)"
+	@echo "make lint       ruff check + format check;  make typecheck: mypy"
+	@echo "make protos     regenerate the gRPC stubs from protos/*.proto"
+	@echo "make bench      print the CPU benchmark figures"
+
+$(STAMP): pyproject.toml setup.py
+	test -d $(VENV) || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e ".[all,dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python scripts/demo.py
+
+test: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+typecheck: $(STAMP)
+	$(BIN)/mypy tadpole server
+
+protos: $(STAMP)
+	$(BIN)/python protos/build.py
+
+bench: $(STAMP)
+	$(BIN)/tadpole bench all
+
+clean:
+	rm -rf build *.egg-info .pytest_cache .ruff_cache .mypy_cache protos/*_pb2*.py protos/*_pb2.pyi
