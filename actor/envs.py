@@ -24,6 +24,7 @@ from typing import Any, Literal, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
+
 from tadpole.actor import rendering, textures
 
 rendering.ensure_gl_backend()  # MUJOCO_GL is read when mujoco is first imported

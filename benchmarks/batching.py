@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+
 from tadpole.benchmarks.common import closed_loop, served
 
 

@@ -28,11 +28,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
 
     from tadpole.benchmarks.common import served
+    from tadpole.client import RewardClient
     from tadpole.server.diffusion import DiffusionScorer
     from tadpole.server.scorer import ScoreJob
     from tadpole.server.tiny import make_tiny_model
-
-    from tadpole.client import RewardClient
 
     with tempfile.TemporaryDirectory() as tmp:
         model = a.model or str(make_tiny_model(f"{tmp}/tiny"))

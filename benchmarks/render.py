@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
+
 from tadpole.actor import rendering
 
 DEFAULT_TASKS = ("humanoid-stand", "dog-stand", "mw-door-open")

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from tadpole.server.invariant import make_batch_invariant
 from tadpole.server.models import DType, resolve_device, resolve_dtype, resolve_model_dir
 from tadpole.server.reward import PredictionType, align_rec, to_epsilon

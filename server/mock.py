@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from tadpole.server.reward import align_rec
 from tadpole.server.scorer import FrameTerms, ScoreJob, ScorerInfo, draw_batch_noise, split_terms
 

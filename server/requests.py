@@ -13,9 +13,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from tadpole.server.reward import W_ALIGN, W_REC
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
-
 from tadpole.wire import WireError, decode_frames
 
 MAX_WEIGHT = 1e6

@@ -16,6 +16,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+
 from tadpole.server.reward import W_ALIGN, W_REC, PredictionType, combine
 
 NOISE_RANGE_IMAGE = (400, 500)

@@ -14,19 +14,28 @@ import time
 from collections.abc import Callable
 from concurrent import futures
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+import tadpole
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import Defaults, InvalidRequest, Limits, parse_score_request
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, FrameTerms, ScoreJob, Scorer
 
-import tadpole
-
 log = logging.getLogger("tadpole.server")
+
+
+class RequestMetrics(Protocol):
+    """What the servers report to (tadpole.server.http.Metrics fits)."""
+
+    def observe_request(self, protocol: str, status: str, seconds: float, frames: int) -> None: ...
+
+    def observe_batch(self, requests: int, units: int, seconds: float) -> None: ...
+
 
 SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
 
@@ -44,6 +53,10 @@ class ServeConfig:
     )
     host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
     port: int = field(default=50051, metadata={"help": "gRPC port (0 picks a free one)"})
+    http_port: int | None = field(
+        default=None,
+        metadata={"help": "also serve HTTP (FastAPI) on this port; 0 picks one; unset: off"},
+    )
     port_file: str | None = field(
         default=None, metadata={"help": "write the bound port to this file once listening"}
     )
@@ -117,7 +130,13 @@ def build_scorer(config: ServeConfig) -> Scorer:
 class ScoringCore:
     """The scorer behind the batcher: what every protocol shell submits to."""
 
-    def __init__(self, scorer: Scorer, config: ServeConfig):
+    def __init__(
+        self,
+        scorer: Scorer,
+        config: ServeConfig,
+        *,
+        on_batch: Callable[[int, int, float], None] | None = None,
+    ):
         self.scorer = scorer
         self.config = config
         self.batcher: DynamicBatcher[ScoreJob, FrameTerms] = DynamicBatcher(
@@ -127,6 +146,7 @@ class ScoringCore:
             max_queue=config.max_queue,
             idle_s=None if config.idle_ms is None else config.idle_ms / 1000.0,
             name="tadpole-batcher",
+            on_batch=on_batch,
         )
 
     def parse(self, **values) -> ScoreJob:
@@ -181,8 +201,9 @@ class ScoringCore:
 class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
     """gRPC shell: decode, validate, submit, encode."""
 
-    def __init__(self, ready: Callable[[], ScoringCore | None]):
+    def __init__(self, ready: Callable[[], ScoringCore | None], metrics: RequestMetrics | None):
         self._ready = ready
+        self._metrics = metrics
 
     def _core(self, context: grpc.ServicerContext) -> ScoringCore:
         core = self._ready()
@@ -192,6 +213,20 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
         return core
 
     def Score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
+        started = time.perf_counter()
+        try:
+            response = self._score(request, context)
+        except BaseException:
+            self._observe(context.code() or grpc.StatusCode.UNKNOWN, started, 0)
+            raise
+        self._observe(grpc.StatusCode.OK, started, len(response.rewards))
+        return response
+
+    def _observe(self, code: grpc.StatusCode, started: float, frames: int) -> None:
+        if self._metrics is not None:
+            self._metrics.observe_request("grpc", code.name, time.perf_counter() - started, frames)
+
+    def _score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
         core = self._core(context)
         try:
             job = core.parse(
@@ -244,8 +279,15 @@ class RewardServer:
     Health is NOT_SERVING until the scorer is loaded and warmed up, then SERVING.
     """
 
-    def __init__(self, config: ServeConfig, scorer_factory: Callable[[], Scorer] | None = None):
+    def __init__(
+        self,
+        config: ServeConfig,
+        scorer_factory: Callable[[], Scorer] | None = None,
+        *,
+        metrics: RequestMetrics | None = None,
+    ):
         self.config = config
+        self.metrics = metrics
         self._factory = scorer_factory or (lambda: build_scorer(config))
         self.core: ScoringCore | None = None
         self.load_error: BaseException | None = None
@@ -261,7 +303,7 @@ class RewardServer:
             options=opts,
         )
         reward_pb2_grpc.add_RewardServiceServicer_to_server(
-            RewardServicer(lambda: self.core), self.grpc
+            RewardServicer(lambda: self.core, metrics), self.grpc
         )
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
         self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -290,7 +332,8 @@ class RewardServer:
 
     def _load(self) -> None:
         try:
-            core = ScoringCore(self._factory(), self.config)
+            on_batch = None if self.metrics is None else self.metrics.observe_batch
+            core = ScoringCore(self._factory(), self.config, on_batch=on_batch)
             if self.config.warmup:
                 core.warmup()
             self.core = core

@@ -18,7 +18,12 @@ def _serve(args: argparse.Namespace) -> int:
 
     offline()
     config = from_args(ServeConfig, args)
-    server = RewardServer(config)
+    metrics = None
+    if config.http_port is not None:
+        from tadpole.server.http import Metrics
+
+        metrics = Metrics()
+    server = RewardServer(config, metrics=metrics)
     port = server.start()
     what = config.model if config.scorer == "diffusion" else "mock"
     print(
@@ -26,6 +31,17 @@ def _serve(args: argparse.Namespace) -> int:
         f"scorer ({what})",
         flush=True,
     )
+    http = None
+    if config.http_port is not None:
+        from tadpole.server.http import HttpServer, create_app
+
+        http = HttpServer(
+            create_app(lambda: server.core, metrics=metrics), config.host, config.http_port
+        )
+        http_port = http.start()
+        print(
+            f"tadpole serve: HTTP on http://{config.host}:{http_port} (docs at /docs)", flush=True
+        )
     if config.port_file:  # written atomically: readers never see a partial file
         tmp = Path(f"{config.port_file}.tmp")
         tmp.write_text(f"{port}\n")
@@ -35,14 +51,17 @@ def _serve(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         core = server.wait_ready()
-    except ModelNotFoundError as e:
-        print(f"tadpole serve: {e}", file=sys.stderr)
-        server.stop(0)
-        return 2
     except Exception as e:
-        print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
+        if http is not None:
+            http.stop()
         server.stop(0)
+        if isinstance(e, ModelNotFoundError):
+            print(f"tadpole serve: {e}", file=sys.stderr)
+            return 2
+        print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+    if metrics is not None:
+        metrics.track_queue_depth(lambda: core.batcher.depth)
     info = core.scorer.info
     print(
         f"tadpole serve: SERVING {info.kind} scorer on {info.device} ({info.dtype}, "
@@ -52,6 +71,8 @@ def _serve(args: argparse.Namespace) -> int:
     )
     stop.wait()
     print("tadpole serve: shutting down", flush=True)
+    if http is not None:
+        http.stop()
     server.stop(grace=2.0)
     return 0
 

@@ -6,6 +6,7 @@ import threading
 import time
 
 import pytest
+
 from tadpole.server.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
 
 

@@ -9,6 +9,7 @@ rendering.ensure_gl_backend()  # before anything imports mujoco
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
 from tadpole.actor import envs, textures  # noqa: E402
 
 PAPER_TASKS = [

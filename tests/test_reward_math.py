@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+
 from tadpole.server.reward import align_rec, combine, symlog, to_epsilon
 
 

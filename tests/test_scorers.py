@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from tadpole.server.diffusion import DiffusionScorer, frames_to_pixels
 from tadpole.server.mock import MockScorer
 from tadpole.server.models import ModelNotFoundError

@@ -9,10 +9,10 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from tadpole.protos import reward_pb2, reward_pb2_grpc
-from tadpole.server.mock import MockScorer
 
 from tadpole.client import RewardClient
+from tadpole.protos import reward_pb2, reward_pb2_grpc
+from tadpole.server.mock import MockScorer
 
 PROMPT = "a person standing"
 

@@ -1,0 +1,685 @@
+"""The HTTP reward endpoint (FastAPI): the same scoring as gRPC, with JSON or msgpack bodies.
+
+A thin shell like the gRPC servicer: it decodes the body, validates it with the same
+`ScoringCore.parse`, submits to the same batcher (one queue serves both protocols), and encodes
+the answer in the request's encoding. Bad input gets a status with a one-line reason
+(`{"detail": "..."}`), never a traceback. Routes:
+
+- `POST /v1/score`: `application/json` (frames as base64) or `application/msgpack` (frames as
+  raw bytes), keys named as in `protos/reward.proto`'s `ScoreRequest`.
+- `GET /v1/info`: `GetInfo` as proto3 JSON.
+- `GET /healthz`: 200 `SERVING` once the model is loaded, 503 `NOT_SERVING` before.
+- `GET /metrics`: Prometheus text, from a per-`Metrics` registry.
+- `GET /docs`, `/openapi.json`: the OpenAPI description of all of the above.
+
+Nothing on this endpoint is ever unpickled; msgpack is unpacked with size limits and no ext
+types.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent import futures
+from typing import Annotated, Any, Literal
+
+import msgpack
+import uvicorn
+from fastapi import FastAPI, Header, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse, Response
+from google.protobuf import json_format
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic.json_schema import models_json_schema
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+import tadpole
+from tadpole.server.batcher import BatcherClosed, DeadlineExpired, QueueFull
+from tadpole.server.requests import InvalidRequest
+from tadpole.server.scorer import FrameTerms, ScoreJob
+from tadpole.server.service import ScoringCore
+
+log = logging.getLogger("tadpole.server.http")
+
+Encoding = Literal["json", "msgpack"]
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+_MEDIA_TYPES: dict[str, Encoding] = {
+    JSON: "json",
+    MSGPACK: "msgpack",
+    "application/x-msgpack": "msgpack",
+    "application/vnd.msgpack": "msgpack",
+}
+_CONTENT_TYPE: dict[Encoding, str] = {"json": JSON, "msgpack": MSGPACK}
+
+INLINE_DECODE_BYTES = 1 << 20
+"""Bodies up to this size are decoded on the event loop; larger ones in a worker thread."""
+
+LOADING = "the model is still loading; retry"
+
+
+# --- metrics -------------------------------------------------------------------------------
+
+
+class Metrics:
+    """Prometheus metrics for every protocol shell, in a registry of their own (not the global).
+
+    The HTTP app records its requests; the gRPC servicer can call `observe_request` too, and
+    `observe_batch` fits `DynamicBatcher`'s `on_batch(n_items, units, seconds)` callback.
+    """
+
+    def __init__(self, registry: CollectorRegistry | None = None):
+        self.registry = registry if registry is not None else CollectorRegistry()
+        r = self.registry
+        self.requests = Counter(
+            "tadpole_requests",
+            "Score requests by protocol and status code",
+            ["protocol", "code"],
+            registry=r,
+        )
+        self.latency = Histogram(
+            "tadpole_request_seconds",
+            "Score request latency, seconds",
+            ["protocol"],
+            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30),
+            registry=r,
+        )
+        self.frames = Counter(
+            "tadpole_frames_scored", "Frames scored, by protocol", ["protocol"], registry=r
+        )
+        powers = tuple(float(2**i) for i in range(11))  # 1 .. 1024
+        self.batch_units = Histogram(
+            "tadpole_batch_units",
+            "Noise draws (frames x noise_samples) per model call",
+            buckets=powers,
+            registry=r,
+        )
+        self.batch_requests = Histogram(
+            "tadpole_batch_requests", "Requests per model call", buckets=powers, registry=r
+        )
+        self.batch_seconds = Histogram(
+            "tadpole_batch_seconds", "Model time per batch, seconds", registry=r
+        )
+        self.queue_depth = Gauge(
+            "tadpole_queue_depth", "Requests waiting in the batcher's queue", registry=r
+        )
+
+    def observe_request(self, protocol: str, status: str, seconds: float, frames: int) -> None:
+        """One finished score request; `frames` is the number scored (0 when it failed)."""
+        self.requests.labels(protocol, status).inc()
+        self.latency.labels(protocol).observe(seconds)
+        if frames:
+            self.frames.labels(protocol).inc(frames)
+
+    def observe_batch(self, requests: int, units: int, seconds: float) -> None:
+        """One model call of the batcher (`DynamicBatcher.on_batch`)."""
+        self.batch_requests.observe(requests)
+        self.batch_units.observe(units)
+        self.batch_seconds.observe(seconds)
+
+    def track_queue_depth(self, depth: Callable[[], float]) -> None:
+        """Read the queue-depth gauge from `depth()` at every scrape."""
+        self.queue_depth.set_function(depth)
+
+    def attach(self, core: ScoringCore) -> None:
+        """Record `core`'s batches, unless its batcher already reports to someone else."""
+        if core.batcher.on_batch is None:
+            core.batcher.on_batch = self.observe_batch
+
+    def render(self) -> bytes:
+        """The registry in Prometheus text format."""
+        return generate_latest(self.registry)
+
+
+# --- bodies (also the OpenAPI schemas) -----------------------------------------------------
+
+Int32 = Annotated[int, Field(ge=-(2**31), lt=2**31)]
+UInt32 = Annotated[int, Field(ge=0, lt=2**32)]
+UInt64 = Annotated[int, Field(ge=0, lt=2**64)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+class NoiseRange(_Strict):
+    """An integer noise-level range [low, high) for the diffusion timestep t."""
+
+    low: Int32
+    high: Int32
+
+
+class _ScoreRequestFields(_Strict):
+    prompt: str = Field(
+        description='Text prompt, e.g. "a person standing". Non-empty, at most '
+        "limits.max_prompt_chars characters."
+    )
+    shape: list[Int32] = Field(description="(N, H, W, 3).")
+    seeds: list[UInt64] = Field(
+        default_factory=list,
+        description="Empty (the server draws seeds and returns them) or one per frame. The "
+        "same frame, prompt, seed and model give the same reward alone or in any batch.",
+    )
+    noise_range: NoiseRange | None = Field(
+        default=None, description="Noise-level range; absent or null: the server default."
+    )
+    w_align: float | None = Field(
+        default=None, description="Weight of symlog(w_align * align); absent: server default."
+    )
+    w_rec: float | None = Field(
+        default=None, description="Weight of symlog(w_rec * rec); absent: server default."
+    )
+    noise_samples: UInt32 = Field(
+        default=0, description="Noise draws per frame, averaged; 0: the server default."
+    )
+
+
+class ScoreRequestJson(_ScoreRequestFields):
+    """`POST /v1/score` as `application/json`."""
+
+    frames: str = Field(
+        description="Standard padded base64 of N*H*W*3 bytes of uint8 RGB, row-major (N, H, W, 3)."
+    )
+
+
+class ScoreRequestMsgpack(_ScoreRequestFields):
+    """`POST /v1/score` as `application/msgpack`: the JSON body's keys; frames as msgpack bin."""
+
+    frames: bytes = Field(
+        description="N*H*W*3 bytes of uint8 RGB, row-major (N, H, W, 3), as msgpack bin."
+    )
+
+
+class ScoreResponse(BaseModel):
+    """One value per frame, in request order (the same body as JSON or as msgpack)."""
+
+    rewards: list[float]
+    align: list[float]
+    rec: list[float]
+    seeds: list[UInt64] = Field(description="The seeds used (the request's or the server's).")
+    timesteps: list[int] = Field(
+        description="The noise level each frame was scored at (its first draw)."
+    )
+
+
+class Error(BaseModel):
+    """Why a request failed, in one line."""
+
+    detail: str
+
+
+class Health(BaseModel):
+    status: Literal["SERVING", "NOT_SERVING"]
+
+
+class InfoLimits(BaseModel):
+    max_batch: int
+    max_request_frames: int
+    max_frame_side: int
+    max_prompt_chars: int
+    max_noise_samples: int
+    max_message_bytes: str = Field(description="uint64, a decimal string (proto3 JSON).")
+    max_queue: int
+    max_delay_ms: float
+
+
+class Info(BaseModel):
+    """`GetInfo` in proto3 JSON (field names as in reward.proto)."""
+
+    version: str
+    scorer: str
+    model: str
+    dtype: str
+    device: str
+    resolution: int
+    prediction_type: str
+    num_train_timesteps: int
+    w_align: float
+    w_rec: float
+    noise_range: NoiseRange
+    noise_samples: int
+    limits: InfoLimits
+
+
+# --- decoding ------------------------------------------------------------------------------
+
+
+class _Reject(Exception):
+    """An HTTP error with a one-line reason."""
+
+    def __init__(self, status: int, detail: str, headers: dict[str, str] | None = None):
+        super().__init__(detail)
+        self.status = status
+        self.detail = _one_line(detail)
+        self.headers = headers
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _media_type(value: str | None) -> str:
+    return (value or "").split(";", 1)[0].strip().lower()
+
+
+def _validation_reason(e: ValidationError) -> str:
+    errors = e.errors(include_url=False)
+    first = errors[0]
+    where = ".".join(str(part) for part in first["loc"])
+    reason = f"{where}: {first['msg']}" if where else first["msg"]
+    return reason + (f" (and {len(errors) - 1} more)" if len(errors) > 1 else "")
+
+
+def _no_ext(code: int, data: bytes) -> Any:
+    raise ValueError(f"msgpack ext type {code} is not accepted")
+
+
+def _decode_body(body: bytes, encoding: Encoding, core: ScoringCore) -> _ScoreRequestFields:
+    """Body bytes -> a type-checked request, or _Reject(422)."""
+    try:
+        if encoding == "json":
+            return ScoreRequestJson.model_validate_json(body)
+        limits, config = core.config.limits, core.config
+        try:
+            obj = msgpack.unpackb(
+                body,
+                raw=False,
+                strict_map_key=True,
+                use_list=True,
+                ext_hook=_no_ext,
+                max_bin_len=config.max_message_bytes,
+                max_str_len=4 * limits.max_prompt_chars,  # UTF-8: at most 4 bytes a character
+                max_array_len=max(4, limits.max_request_frames),
+                max_map_len=len(ScoreRequestMsgpack.model_fields),
+            )
+        except Exception as e:  # msgpack's errors: ValueError subclasses, TypeError
+            raise _Reject(422, f"body is not valid msgpack for this server: {e}") from None
+        return ScoreRequestMsgpack.model_validate(obj)
+    except ValidationError as e:
+        raise _Reject(422, _validation_reason(e)) from None
+    except RecursionError:
+        raise _Reject(422, "body is nested too deeply") from None
+
+
+def _to_job(body: bytes, encoding: Encoding, core: ScoringCore) -> ScoreJob:
+    """Decode and validate a score body exactly as gRPC does (`ScoringCore.parse`)."""
+    request = _decode_body(body, encoding, core)
+    if isinstance(request, ScoreRequestJson):
+        try:
+            frames = base64.b64decode(request.frames, validate=True)
+        except (binascii.Error, ValueError):
+            raise _Reject(422, "frames: not valid base64 (standard alphabet, padded)") from None
+    else:
+        assert isinstance(request, ScoreRequestMsgpack)
+        frames = request.frames
+    nr = request.noise_range
+    try:
+        return core.parse(
+            prompt=request.prompt,
+            frames=frames,
+            shape=request.shape,
+            seeds=request.seeds,
+            noise_range=None if nr is None else (nr.low, nr.high),
+            w_align=request.w_align,
+            w_rec=request.w_rec,
+            noise_samples=request.noise_samples,
+        )
+    except InvalidRequest as e:
+        raise _Reject(422, str(e)) from None
+
+
+def _is_q_zero(param: str) -> bool:
+    name, _, value = param.partition("=")
+    if name.strip().lower() != "q":
+        return False
+    try:
+        return float(value) == 0.0
+    except ValueError:
+        return False
+
+
+def _response_encoding(accept: str | None, request_encoding: Encoding) -> Encoding:
+    """The request's encoding unless Accept asks for the other one; _Reject(406) if neither."""
+    if not accept:
+        return request_encoding
+    allowed: set[str] = set()
+    for item in accept.split(","):
+        media, *params = (p.strip() for p in item.split(";"))
+        if not any(_is_q_zero(p) for p in params):
+            allowed.add(media.lower())
+    if {"*/*", "application/*", _CONTENT_TYPE[request_encoding]} & allowed:
+        return request_encoding
+    for media, encoding in _MEDIA_TYPES.items():
+        if media in allowed:
+            return encoding
+    raise _Reject(406, f"Accept allows neither {JSON} nor {MSGPACK}")
+
+
+def _encode(terms: FrameTerms, job: ScoreJob, encoding: Encoding) -> bytes:
+    payload = {
+        "rewards": terms.reward.tolist(),
+        "align": terms.align.tolist(),
+        "rec": terms.rec.tolist(),
+        "seeds": job.seeds.tolist(),
+        "timesteps": terms.timesteps.tolist(),
+    }
+    if encoding == "msgpack":
+        return msgpack.packb(payload, use_bin_type=True)
+    try:
+        return json.dumps(payload, allow_nan=False, separators=(",", ":")).encode()
+    except ValueError:
+        raise _Reject(
+            500, "the scorer returned non-finite values, which JSON cannot carry (use msgpack)"
+        ) from None
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    """The whole body, or _Reject(413) as soon as it is known to exceed `limit` bytes."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise _Reject(413, f"body of {int(declared)} bytes exceeds the {limit}-byte limit")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise _Reject(413, f"body exceeds the {limit}-byte limit")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+async def _until_disconnected(request: Request) -> None:
+    """Return when the client hangs up (the body has been read: only that message is left)."""
+    try:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+    except Exception:  # cannot watch this connection: never report a disconnect
+        await asyncio.Event().wait()
+
+
+async def _result(
+    request: Request, future: futures.Future[FrameTerms], timeout: float | None
+) -> FrameTerms:
+    """Await the batcher's future; dropping the work if the client leaves or time runs out."""
+    result = asyncio.wrap_future(future)
+    gone = asyncio.ensure_future(_until_disconnected(request))
+    try:
+        done, _ = await asyncio.wait(
+            {result, gone}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
+        )
+    finally:
+        gone.cancel()
+    if result not in done:
+        result.cancel()  # cancels `future` too, so the batcher skips it if not yet started
+        if gone in done:
+            raise _Reject(499, "client disconnected")
+        raise _Reject(504, "deadline passed before scoring")
+    if result.cancelled():
+        raise _Reject(503, "the request was cancelled")
+    try:
+        return result.result()
+    except DeadlineExpired:
+        raise _Reject(504, "deadline passed before scoring") from None
+    except BatcherClosed:
+        raise _Reject(503, "the server is shutting down") from None
+    except Exception as e:
+        log.exception("scoring failed")
+        raise _Reject(500, f"scoring failed: {type(e).__name__}") from None
+
+
+def _error(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=status, headers=headers)
+
+
+# --- the app -------------------------------------------------------------------------------
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    406: {"model": Error, "description": "Accept allows neither JSON nor msgpack"},
+    413: {"model": Error, "description": "Body larger than limits.max_message_bytes"},
+    415: {"model": Error, "description": "Content-Type is neither JSON nor msgpack"},
+    422: {"model": Error, "description": "Invalid request, with the one-line reason"},
+    429: {"model": Error, "description": "The batcher's queue is full; back off and retry"},
+    503: {"model": Error, "description": "The model is still loading (or the server stopping)"},
+    504: {"model": Error, "description": "The deadline passed before the frames were scored"},
+}
+
+_SCORE_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "The keys of reward.proto's ScoreRequest. As JSON, frames is base64; "
+        "as msgpack (application/msgpack) the same keys, with frames as raw bytes (bin).",
+        "content": {
+            JSON: {"schema": {"$ref": "#/components/schemas/ScoreRequestJson"}},
+            MSGPACK: {"schema": {"$ref": "#/components/schemas/ScoreRequestMsgpack"}},
+        },
+    },
+    "responses": {
+        "200": {
+            "description": "One reward per frame with its terms, in the request's encoding "
+            "(or the one Accept asks for).",
+            "content": {MSGPACK: {"schema": {"$ref": "#/components/schemas/ScoreResponse"}}},
+        }
+    },
+}
+
+
+def create_app(
+    core: Callable[[], ScoringCore | None], *, metrics: Metrics | None = None
+) -> FastAPI:
+    """The HTTP app around `core()` (None while the model loads), sharing its batcher."""
+    metrics = metrics if metrics is not None else Metrics()
+    app = FastAPI(
+        title="TADPoLe reward service",
+        version=tadpole.__version__,
+        description="Dense RL rewards from a frozen text-to-image diffusion model: the HTTP "
+        "face of tadpole.v1.RewardService (JSON or msgpack bodies).",
+    )
+    app.state.metrics = metrics
+
+    def current() -> ScoringCore | None:
+        c = core()
+        if c is not None:
+            metrics.attach(c)
+        return c
+
+    def depth() -> float:
+        c = core()
+        return 0.0 if c is None else float(c.batcher.depth)
+
+    metrics.track_queue_depth(depth)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_params(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        first = errors[0]
+        where = ".".join(str(p) for p in first.get("loc", ()) if p not in ("query", "header"))
+        detail = _one_line(f"{where}: {first.get('msg', 'invalid')}" if where else "invalid")
+        if request.url.path == "/v1/score":
+            metrics.observe_request("http", "422", 0.0, 0)
+        return _error(422, detail)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.error("unexpected error on %s: %r", request.url.path, exc)
+        return _error(500, f"internal error: {type(exc).__name__}")
+
+    @app.post(
+        "/v1/score",
+        response_model=ScoreResponse,
+        responses=_ERRORS,
+        openapi_extra=_SCORE_BODY,
+        summary="Score frames against a prompt",
+    )
+    async def score(
+        request: Request,
+        timeout_s: Annotated[
+            float | None,
+            Query(gt=0, allow_inf_nan=False, description="Deadline, seconds from arrival"),
+        ] = None,
+        x_timeout_seconds: Annotated[
+            float | None,
+            Header(gt=0, allow_inf_nan=False, description="Deadline, seconds from arrival"),
+        ] = None,
+    ) -> Response:
+        """One reward per frame with its align and rec terms (gRPC `Score`)."""
+        started = time.perf_counter()
+        arrived = time.monotonic()
+        timeouts = [t for t in (timeout_s, x_timeout_seconds) if t is not None]
+        deadline = arrived + min(timeouts) if timeouts else None
+        frames, status = 0, 500
+        try:
+            c = current()
+            if c is None:
+                raise _Reject(503, LOADING)
+            encoding = _MEDIA_TYPES.get(_media_type(request.headers.get("content-type")))
+            if encoding is None:
+                raise _Reject(415, f"Content-Type must be {JSON} or {MSGPACK}")
+            coding = request.headers.get("content-encoding", "identity").strip().lower()
+            if coding != "identity":
+                raise _Reject(415, f"Content-Encoding {coding!r} is not supported")
+            answer = _response_encoding(request.headers.get("accept"), encoding)
+            try:
+                body = await _read_body(request, c.config.max_message_bytes)
+            except ClientDisconnect:
+                raise _Reject(499, "client disconnected") from None
+            if len(body) <= INLINE_DECODE_BYTES:
+                job = _to_job(body, encoding, c)
+            else:
+                job = await run_in_threadpool(_to_job, body, encoding, c)
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                raise _Reject(504, "deadline passed before scoring")
+            try:
+                future = c.submit(job, deadline)
+            except QueueFull as e:
+                raise _Reject(429, f"{e}; retry with backoff", {"Retry-After": "1"}) from None
+            except BatcherClosed:
+                raise _Reject(503, "the server is shutting down") from None
+            terms = await _result(request, future, remaining)
+            content = _encode(terms, job, answer)
+            frames, status = job.n, 200
+            return Response(content, media_type=_CONTENT_TYPE[answer])
+        except _Reject as e:
+            status = e.status
+            return _error(e.status, e.detail, e.headers)
+        finally:
+            metrics.observe_request("http", str(status), time.perf_counter() - started, frames)
+
+    @app.get("/v1/info", response_model=Info, responses={503: _ERRORS[503]})
+    async def info() -> Response:
+        """Models, defaults, limits and version (gRPC `GetInfo`)."""
+        c = current()
+        if c is None:
+            return _error(503, LOADING)
+        body = json_format.MessageToDict(
+            c.info(), preserving_proto_field_name=True, always_print_fields_with_no_presence=True
+        )
+        return JSONResponse(body)
+
+    @app.get("/healthz", response_model=Health, responses={503: {"model": Health}})
+    async def healthz() -> Response:
+        """SERVING once the model is loaded and warmed up, NOT_SERVING before."""
+        if current() is None:
+            return JSONResponse({"status": "NOT_SERVING"}, status_code=503)
+        return JSONResponse({"status": "SERVING"})
+
+    @app.get(
+        "/metrics",
+        response_class=Response,
+        responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus"}},
+    )
+    async def prometheus() -> Response:
+        """Prometheus metrics (text exposition format)."""
+        current()
+        return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                description=app.description,
+                routes=app.routes,
+            )
+            _, defs = models_json_schema(
+                [(ScoreRequestJson, "validation"), (ScoreRequestMsgpack, "validation")],
+                ref_template="#/components/schemas/{model}",
+            )
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(defs["$defs"])
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+# --- serving -------------------------------------------------------------------------------
+
+
+class HttpServer:
+    """uvicorn in a background thread; `start()` returns the bound port (port 0 picks one)."""
+
+    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0, *, grace_s: int = 2):
+        self.host = host
+        config = uvicorn.Config(
+            app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=grace_s
+        )
+        self.server = uvicorn.Server(config)
+        self._thread: threading.Thread | None = None
+        self.port = 0
+
+    def start(self, timeout: float = 10.0) -> int:
+        """Listen; returns the bound port, or raises OSError if it cannot."""
+        self._thread = threading.Thread(target=self._run, name="tadpole-http", daemon=True)
+        self._thread.start()
+        until = time.monotonic() + timeout
+        while not self.server.started:
+            if not self._thread.is_alive():
+                raise OSError(f"could not listen on {self.host}:{self.server.config.port}")
+            if time.monotonic() > until:
+                self.stop()
+                raise TimeoutError(f"HTTP server not started within {timeout} s")
+            time.sleep(0.01)
+        self.port = int(self.server.servers[0].sockets[0].getsockname()[1])
+        return self.port
+
+    def _run(self) -> None:
+        try:
+            self.server.run()
+        except SystemExit:  # uvicorn exits when it cannot bind; start() reports it
+            pass
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop accepting, let in-flight requests finish (grace_s), then stop the thread."""
+        if self._thread is None:
+            return
+        self.server.should_exit = True
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            self.server.force_exit = True
+            self._thread.join(timeout)
+        self._thread = None
+
+    def __enter__(self) -> HttpServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
