@@ -65,4 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
     print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
     print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")
+    ceiling = measure(a.max_batch, a.clients, 0.0, a.seconds, a.size, a.max_delay_ms)
+    print(f"  call ceiling (same load, 0 ms model): {ceiling:8.1f} frames/s; the gain can't pass")
+    print(f"  ceiling / unbatched = {ceiling / unbatched:.1f}x on this machine")
     return 0
