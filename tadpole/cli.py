@@ -60,8 +60,6 @@ def _serve(args: argparse.Namespace) -> int:
             return 2
         print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    if metrics is not None:
-        metrics.track_queue_depth(lambda: core.batcher.depth)
     info = core.scorer.info
     print(
         f"tadpole serve: SERVING {info.kind} scorer on {info.device} ({info.dtype}, "

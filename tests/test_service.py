@@ -186,7 +186,7 @@ def test_expired_deadline_is_answered_and_the_work_dropped(serve, frames):
     time.sleep(0.1)
     stats = server.core.batcher.stats
     assert stats.batches == 1  # the expired request was never computed
-    assert stats.expired + stats.items == 2 or stats.expired == 1
+    assert stats.expired == 1 and stats.items == 1
 
 
 def test_full_queue_is_resource_exhausted(serve, frames):
