@@ -1,0 +1,1 @@
+"""A toy text-conditioned diffusion domain the project trains itself (cartpole frames)."""
