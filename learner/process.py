@@ -1,0 +1,721 @@
+"""The learner process (`tadpole learn`): TD-MPC behind the LearnerService protocol.
+
+- `Act` plans for every actor at once: requests from many actors are queued in the same
+  `DynamicBatcher` the reward server uses and planned in one batched MPPI call. Each
+  (actor, env) keeps its own warm-start plan. Until `seed_steps` environment steps have been
+  received, training actions are uniform random (the official TD-MPC seeding).
+- `PutEpisode` appends the episode to the on-disk episode log (fsynced) and only then
+  acknowledges it; an (actor, episode) pair already in the log is acknowledged as a duplicate
+  and not stored again. Evaluation episodes are logged and reported but not trained on.
+- A training thread does `updates_per_step` gradient updates per environment step received,
+  once `seed_steps` are in (so the first update pass catches up on the seed data, as the
+  official loop does). Checkpoints (model, optimisers, schedules, counters, replay
+  priorities, RNG state) are written atomically every `checkpoint_every` env steps and at
+  shutdown. On start, a run folder with a log is resumed: the replay buffer is rebuilt from
+  the log and the agent from the checkpoint, so a killed learner loses nothing it acknowledged.
+- Metrics go to `metrics.csv` and TensorBoard in the run folder.
+
+`python -m tadpole.learner.process --task cartpole-swingup --run-dir runs/x` or `tadpole learn`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import shutil
+import signal
+import threading
+import time
+from collections.abc import Sequence
+from concurrent import futures
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+import torch
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+import tadpole
+from tadpole.config import add_arguments, from_args
+from tadpole.episodes import Episode, EpisodeError, decode_episode
+from tadpole.learner.config import PRESETS, TDMPCConfig, preset_for
+from tadpole.learner.episode_log import EpisodeLog
+from tadpole.learner.replay import ReplayBuffer
+from tadpole.learner.tdmpc import TDMPC, load_checkpoint, save_checkpoint
+from tadpole.protos import learner_pb2, learner_pb2_grpc
+from tadpole.server.batcher import BatcherClosed, DynamicBatcher, QueueFull
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = "tadpole.v1.LearnerService"
+CHECKPOINT = "checkpoint"
+METRICS_CSV = "metrics.csv"
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """`tadpole learn`: the TD-MPC learner serving LearnerService."""
+
+    task: str = field(
+        default="cartpole-swingup", metadata={"help": "task name (tadpole.actor.envs.list_tasks)"}
+    )
+    prompt: str | None = field(
+        default=None, metadata={"help": "the text prompt (recorded; actors send the rewards)"}
+    )
+    run_dir: str = field(
+        default="runs/learner",
+        metadata={"help": "run folder: episode log, checkpoints, metrics; resumed if present"},
+    )
+    host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
+    port: int = field(default=50061, metadata={"help": "gRPC port (0 picks a free one)"})
+    port_file: str | None = field(
+        default=None, metadata={"help": "write the bound port to this file once listening"}
+    )
+    preset: str | None = field(
+        default=None,
+        metadata={"help": f"TD-MPC preset ({', '.join(PRESETS)}); unset: by task"},
+    )
+    set: list[str] = field(
+        default_factory=list,
+        metadata={"help": "TD-MPC overrides as KEY=VALUE, e.g. seed_steps=1000 batch_size=256"},
+    )
+    device: str = field(default="cpu", metadata={"help": "torch device for model and planning"})
+    seed: int = field(default=0, metadata={"help": "seed of the model, replay and planner"})
+    max_act_batch: int = field(
+        default=64, metadata={"help": "states planned together in one MPPI call"}
+    )
+    act_delay_ms: float = field(
+        default=2.0, metadata={"help": "Act batching wait, from the first queued request"}
+    )
+    checkpoint_every: int = field(
+        default=5000, metadata={"help": "write a checkpoint every this many env steps"}
+    )
+    eval_every: int = field(
+        default=0,
+        metadata={"help": "ask for an evaluation episode every N training episodes (0: never)"},
+    )
+    publish_every: int = field(
+        default=100, metadata={"help": "publish policy weights every N updates (GetWeights)"}
+    )
+    train: bool = field(default=True, metadata={"help": "do gradient updates (off: serve only)"})
+    fsync: bool = field(default=True, metadata={"help": "fsync the episode log before acks"})
+    tensorboard: bool = field(default=True, metadata={"help": "write TensorBoard events"})
+    max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
+
+    def tdmpc(self) -> TDMPCConfig:
+        """The preset for the task (or the named one) with the KEY=VALUE overrides applied."""
+        base = PRESETS[self.preset] if self.preset else preset_for(self.task)
+        return apply_overrides(base, self.set)
+
+
+def apply_overrides(cfg: TDMPCConfig, items: Sequence[str]) -> TDMPCConfig:
+    """`["seed_steps=1000", "lr=3e-4"]` -> a copy of `cfg` with those fields, typed by field."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in fields:
+            raise ValueError(
+                f"bad TD-MPC override {item!r}: expected KEY=VALUE, KEY one of the "
+                f"TDMPCConfig fields"
+            )
+        current = getattr(cfg, key)
+        try:
+            if isinstance(current, bool):
+                if raw.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(raw)
+                values[key] = raw.lower() in ("true", "1")
+            elif isinstance(current, tuple):
+                values[key] = tuple(
+                    type(c)(v) for c, v in zip(current, raw.split(","), strict=True)
+                )
+            else:
+                values[key] = type(current)(raw)
+        except ValueError:
+            raise ValueError(
+                f"bad TD-MPC override {item!r}: {key} is a {type(current).__name__}"
+            ) from None
+    return dataclasses.replace(cfg, **values)
+
+
+@dataclass
+class _ActItem:
+    actor_id: str
+    states: np.ndarray  # (N, obs_dim) float32
+    env_ids: list[int]
+    first: list[bool]
+    explore: bool
+    eval: bool
+
+
+class InvalidAct(ValueError):
+    pass
+
+
+def _decode_states(request: learner_pb2.ActRequest, obs_dim: int, max_rows: int) -> np.ndarray:
+    shape = list(request.shape)
+    if len(shape) != 2 or shape[1] != obs_dim:
+        raise InvalidAct(f"states shape must be (N, {obs_dim}), got {shape}")
+    n = shape[0]
+    if not 1 <= n <= max_rows:
+        raise InvalidAct(f"1..{max_rows} states per Act request, got {n}")
+    if len(request.states) != n * obs_dim * 4:
+        raise InvalidAct(
+            f"states has {len(request.states)} bytes; shape {shape} needs {n * obs_dim * 4}"
+        )
+    if len(request.env_ids) != n or len(set(request.env_ids)) != n:
+        raise InvalidAct(f"env_ids must be {n} distinct values, got {list(request.env_ids)}")
+    if len(request.first) not in (0, n):
+        raise InvalidAct(f"first must be empty or have {n} values, got {len(request.first)}")
+    states = np.frombuffer(request.states, dtype="<f4").reshape(n, obs_dim).astype(np.float32)
+    if not np.isfinite(states).all():
+        raise InvalidAct("states contain NaN or infinity")
+    return states
+
+
+class Learner:
+    """The TD-MPC agent, its replay buffer, the episode log and the counters; thread-safe."""
+
+    def __init__(self, config: LearnConfig):
+        from tadpole.actor.envs import make_env
+
+        self.config = config
+        self.run_dir = Path(config.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        env = make_env(config.task)
+        self.obs_dim = int(env.observation_space.shape[0])
+        self.action_dim = int(env.action_space.shape[0])
+        self.episode_steps = int(env.max_episode_steps)
+        self.prompt = config.prompt or env.default_prompt
+        env.close()
+        self.cfg = config.tdmpc()
+        torch.manual_seed(config.seed)
+        self.device = torch.device(config.device)
+        self.agent = TDMPC(
+            self.cfg, self.obs_dim, self.action_dim, device=config.device, seed=config.seed
+        )
+        self.replay = ReplayBuffer(
+            self.cfg,
+            self.obs_dim,
+            self.action_dim,
+            episode_length=self.episode_steps,
+            device=config.device,
+            seed=config.seed,
+        )
+        self._lock = threading.RLock()  # the model, the replay buffer and the counters
+        self._new_data = threading.Condition(self._lock)
+        self._rng = np.random.default_rng(config.seed + 7919)
+        self._plans: dict[tuple[str, int], torch.Tensor] = {}
+        self.env_steps = 0
+        self.updates = 0
+        self.train_episodes = 0
+        self.log_records = 0
+        self._eval_due = 0
+        self._ckpt_steps = 0
+        self._weights: tuple[int, bytes] = (0, b"")
+        self._last_losses: dict[str, float] = {}
+        self._rate = _Rate()
+        self.log = EpisodeLog(self.run_dir / "episodes.log", fsync=config.fsync)
+        self._resume()
+        self._metrics = _MetricsWriter(self.run_dir, config.tensorboard)
+        self._write_config()
+
+    # --- durability -------------------------------------------------------------------------
+
+    def _write_config(self) -> None:
+        doc = {
+            "learn": dataclasses.asdict(self.config),
+            "tdmpc": dataclasses.asdict(self.cfg),
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "episode_steps": self.episode_steps,
+            "prompt": self.prompt,
+            "version": tadpole.__version__,
+        }
+        (self.run_dir / "learner.json").write_text(json.dumps(doc, indent=2) + "\n")
+
+    def _resume(self) -> None:
+        """Rebuild the replay buffer from the log and the agent from the checkpoint."""
+        ckpt = self.run_dir / CHECKPOINT
+        meta: dict[str, Any] = {}
+        if (ckpt / "learner.json").exists():
+            meta = json.loads((ckpt / "learner.json").read_text())
+        at_checkpoint = int(meta.get("log_records", 0))
+        loaded = False
+        for i, ep in enumerate(self.log):
+            if i == at_checkpoint and meta:
+                self._load_checkpoint(ckpt, meta)
+                loaded = True
+            self._ingest(ep)
+        if meta and not loaded:
+            if self.log_records != at_checkpoint:
+                raise RuntimeError(
+                    f"{ckpt} was written after {at_checkpoint} logged episodes, but the log "
+                    f"holds {self.log_records}: the episode log is not this checkpoint's"
+                )
+            self._load_checkpoint(ckpt, meta)
+        if self.log_records:
+            log.info(
+                "resumed %s: %d episodes, %d env steps, %d updates",
+                self.run_dir,
+                self.log_records,
+                self.env_steps,
+                self.updates,
+            )
+
+    def _load_checkpoint(self, ckpt: Path, meta: dict[str, Any]) -> None:
+        load_checkpoint(ckpt / "agent", self.agent, self.replay)
+        self.updates = int(meta["updates"])
+        self._ckpt_steps = int(meta["env_steps"])
+        self._rng.bit_generator.state = meta["act_rng"]
+
+    def checkpoint(self) -> Path:
+        """Write the checkpoint atomically (a new folder renamed over the old one)."""
+        with self._lock:
+            ckpt = self.run_dir / CHECKPOINT
+            tmp = self.run_dir / f"{CHECKPOINT}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+            save_checkpoint(tmp / "agent", self.agent, self.replay)
+            meta = {
+                "updates": self.updates,
+                "env_steps": self.env_steps,
+                "log_records": self.log_records,
+                "act_rng": self._rng.bit_generator.state,
+                "time": time.time(),
+            }
+            (tmp / "learner.json").write_text(json.dumps(meta) + "\n")
+            old = self.run_dir / f"{CHECKPOINT}.old"
+            shutil.rmtree(old, ignore_errors=True)
+            if ckpt.exists():
+                ckpt.rename(old)
+            tmp.rename(ckpt)
+            shutil.rmtree(old, ignore_errors=True)
+            self._ckpt_steps = self.env_steps
+            return ckpt
+
+    # --- episodes ---------------------------------------------------------------------------
+
+    def _ingest(self, ep: Episode) -> None:
+        """Count a logged episode and, unless it is an evaluation one, add it to the replay."""
+        self.log_records += 1
+        if ep.eval:
+            return
+        if ep.obs.shape[1] != self.obs_dim or ep.action.shape[1] != self.action_dim:
+            return  # refused at upload; never in a healthy log
+        self.replay.add_episode(ep.obs, ep.action, ep.reward)
+        self.env_steps += ep.steps
+        self.train_episodes += 1
+
+    def put_episode(self, ep: Episode) -> tuple[bool, bool]:
+        """Store `ep` durably, then train on it. Returns (duplicate, request_eval)."""
+        if ep.obs.shape[1] != self.obs_dim or ep.action.shape[1] != self.action_dim:
+            raise EpisodeError(
+                f"episode has obs_dim {ep.obs.shape[1]} and action_dim {ep.action.shape[1]}; "
+                f"this learner's {self.config.task} has {self.obs_dim} and {self.action_dim}"
+            )
+        with self._lock:
+            if not self.log.append(ep):
+                return True, False
+            self._ingest(ep)
+            self._rate.add(ep.steps if not ep.eval else 0)
+            request_eval = False
+            if not ep.eval and self.config.eval_every:
+                self._eval_due += 1
+                if self._eval_due >= self.config.eval_every:
+                    self._eval_due = 0
+                    request_eval = True
+            self._new_data.notify_all()
+        self._metrics.episode(self, ep)
+        return False, request_eval
+
+    # --- acting -----------------------------------------------------------------------------
+
+    def act_batch(self, items: Sequence[_ActItem]) -> list[tuple[np.ndarray, bool]]:
+        """Plan for every state of every request in one MPPI call per mode (explore/eval)."""
+        out: list[tuple[np.ndarray, bool] | None] = [None] * len(items)
+        with self._lock:
+            seeding = self.env_steps < self.cfg.seed_steps
+        groups: dict[bool, list[int]] = {}
+        for i, item in enumerate(items):
+            if seeding and not item.eval:
+                n = item.states.shape[0]
+                actions = self._rng.uniform(-1, 1, (n, self.action_dim)).astype(np.float32)
+                out[i] = (actions, True)
+                for env_id in item.env_ids:
+                    self._plans.pop((item.actor_id, env_id), None)
+            else:
+                groups.setdefault(item.eval or not item.explore, []).append(i)
+        for eval_mode, idx in groups.items():
+            for i, actions in zip(idx, self._plan([items[i] for i in idx], eval_mode), strict=True):
+                out[i] = (actions, False)
+        return [o for o in out if o is not None]
+
+    def _plan(self, items: Sequence[_ActItem], eval_mode: bool) -> list[np.ndarray]:
+        keys = [(it.actor_id, e) for it in items for e in it.env_ids]
+        firsts = [f for it in items for f in (it.first or [False] * len(it.env_ids))]
+        obs = torch.from_numpy(np.concatenate([it.states for it in items])).to(self.device)
+        prev = [None if f else self._plans.get(k) for k, f in zip(keys, firsts, strict=True)]
+        has_prev = torch.tensor([p is not None for p in prev], dtype=torch.bool)
+        prev_mean = None
+        if has_prev.any():  # rows planned before a horizon change start afresh
+            shape = next(p for p in prev if p is not None).shape
+            usable = [p is not None and p.shape == shape for p in prev]
+            zeros = torch.zeros(shape, device=self.device)
+            prev_mean = torch.stack(
+                [p if ok else zeros for p, ok in zip(prev, usable, strict=True)]
+            )
+            has_prev = torch.tensor(usable, dtype=torch.bool)
+        with self._lock, torch.no_grad():
+            actions, mean = self.agent.plan(
+                obs,
+                step=self.env_steps,
+                eval_mode=eval_mode,
+                prev_mean=prev_mean,
+                has_prev=has_prev,
+            )
+        for k, m in zip(keys, mean, strict=True):
+            self._plans[k] = m
+        actions_np = actions.float().cpu().numpy()
+        splits = np.cumsum([len(it.env_ids) for it in items])[:-1]
+        return list(np.split(actions_np, splits))
+
+    # --- training ---------------------------------------------------------------------------
+
+    def updates_due(self) -> int:
+        if not self.config.train or self.env_steps < self.cfg.seed_steps:
+            return 0
+        return int(self.env_steps * self.cfg.updates_per_step) - self.updates
+
+    def train_step(self) -> dict[str, float]:
+        with self._lock:
+            losses = self.agent.update(self.replay, step=self.env_steps)
+            self.updates += 1
+            self._last_losses = losses
+            if self.updates % self.config.publish_every == 0:
+                self._publish()
+        self._rate.update()
+        return losses
+
+    def maybe_checkpoint(self) -> None:
+        if self.env_steps - self._ckpt_steps >= self.config.checkpoint_every:
+            self.checkpoint()
+
+    def wait_for_data(self, timeout: float) -> None:
+        with self._new_data:
+            if self.updates_due() <= 0:
+                self._new_data.wait(timeout)
+
+    def _publish(self) -> None:
+        from safetensors.torch import save
+
+        state = {
+            k: v.detach().cpu().contiguous() for k, v in self.agent.policy_state_dict().items()
+        }
+        self._weights = (self._weights[0] + 1, save(state))
+
+    def weights(self) -> tuple[int, bytes]:
+        with self._lock:
+            if self._weights[0] == 0:
+                self._publish()
+            return self._weights
+
+    def status(self) -> dict[str, float]:
+        with self._lock:
+            return {
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "episodes": self.log_records,
+                "env_steps_per_s": self._rate.steps_per_s(),
+                "updates_per_s": self._rate.updates_per_s(),
+                **self._last_losses,
+            }
+
+    def close(self) -> None:
+        self._metrics.close()
+        self.log.close()
+
+
+class _Rate:
+    """Env steps/s and updates/s over the last minute."""
+
+    def __init__(self, window_s: float = 60.0):
+        self.window_s = window_s
+        self._steps: list[tuple[float, int]] = []
+        self._updates: list[float] = []
+
+    def add(self, steps: int) -> None:
+        self._steps.append((time.monotonic(), steps))
+
+    def update(self) -> None:
+        self._updates.append(time.monotonic())
+        if len(self._updates) > 4096:
+            del self._updates[:2048]
+
+    def steps_per_s(self) -> float:
+        now = time.monotonic()
+        self._steps = [(t, n) for t, n in self._steps if now - t < self.window_s]
+        if len(self._steps) < 2:
+            return 0.0
+        span = now - self._steps[0][0]
+        return sum(n for _, n in self._steps[1:]) / max(span, 1e-6)
+
+    def updates_per_s(self) -> float:
+        now = time.monotonic()
+        recent = [t for t in self._updates if now - t < 10.0]
+        if len(recent) < 2:
+            return 0.0
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-6)
+
+
+class _MetricsWriter:
+    """One CSV row per received episode (train and eval), mirrored to TensorBoard."""
+
+    FIELDS = [
+        "time", "kind", "actor_id", "episode", "env_steps", "updates", "steps",
+        "text_return", "gt_return", "success", "env_steps_per_s", "updates_per_s",
+        "consistency_loss", "reward_loss", "value_loss", "pi_loss", "total_loss",
+    ]  # fmt: skip
+
+    def __init__(self, run_dir: Path, tensorboard: bool):
+        path = run_dir / METRICS_CSV
+        new = not path.exists()
+        self._file = open(path, "a", newline="")  # noqa: SIM115
+        self._csv = csv.DictWriter(self._file, self.FIELDS, extrasaction="ignore")
+        if new:
+            self._csv.writeheader()
+        self._lock = threading.Lock()
+        self._tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self._tb = SummaryWriter(str(run_dir / "tensorboard"))
+            except ImportError:  # tensorboard is optional
+                log.warning("tensorboard is not installed; metrics go to %s only", path)
+
+    def episode(self, learner: Learner, ep: Episode) -> None:
+        status = learner.status()
+        row = {
+            "time": f"{time.time():.3f}",
+            "kind": "eval" if ep.eval else "train",
+            "actor_id": ep.actor_id,
+            "episode": ep.episode,
+            "steps": ep.steps,
+            "text_return": ep.text_return,
+            "gt_return": ep.gt_return,
+            "success": float(ep.success.any()),
+            **status,
+        }
+        with self._lock:
+            self._csv.writerow(row)
+            self._file.flush()
+            if self._tb is not None:
+                kind = row["kind"]
+                step = int(status["env_steps"])
+                for key in ("text_return", "gt_return", "success"):
+                    self._tb.add_scalar(f"{kind}/{key}", float(row[key]), step)
+                for key, value in status.items():
+                    if key not in ("env_steps", "episodes"):
+                        self._tb.add_scalar(f"train/{key}", float(value), step)
+
+    def close(self) -> None:
+        with self._lock:
+            self._file.close()
+            if self._tb is not None:
+                self._tb.close()
+
+
+class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
+    """gRPC face of a Learner: validation and status codes here, the work in Learner."""
+
+    def __init__(self, learner: Learner, config: LearnConfig):
+        self.learner = learner
+        self.config = config
+        self.batcher: DynamicBatcher[_ActItem, tuple[np.ndarray, bool]] = DynamicBatcher(
+            learner.act_batch,
+            max_batch=config.max_act_batch,
+            max_delay_s=config.act_delay_ms / 1000.0,
+            max_queue=1024,
+            name="tadpole-act",
+        )
+
+    def Act(self, request: learner_pb2.ActRequest, context: grpc.ServicerContext):
+        try:
+            states = _decode_states(request, self.learner.obs_dim, self.config.max_act_batch)
+            if not request.actor_id:
+                raise InvalidAct("actor_id is required")
+        except InvalidAct as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        item = _ActItem(
+            request.actor_id,
+            states,
+            list(request.env_ids),
+            list(request.first),
+            request.explore,
+            request.eval,
+        )
+        remaining = context.time_remaining()
+        deadline = None if remaining is None else time.monotonic() + remaining
+        try:
+            actions, random = self.batcher.submit(item, states.shape[0], deadline).result()
+        except QueueFull as e:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
+        except BatcherClosed as e:
+            context.abort(grpc.StatusCode.UNAVAILABLE, str(e))
+        return learner_pb2.ActResponse(
+            actions=np.ascontiguousarray(actions, dtype="<f4").tobytes(),
+            shape=list(actions.shape),
+            random=random,
+            weights_version=self.learner._weights[0],
+        )
+
+    def PutEpisode(self, request: learner_pb2.Episode, context: grpc.ServicerContext):
+        try:
+            ep = decode_episode(request.payload)
+            if (ep.actor_id, ep.episode) != (request.actor_id, request.episode):
+                raise EpisodeError(
+                    f"payload names ({ep.actor_id}, {ep.episode}), the request "
+                    f"({request.actor_id}, {request.episode})"
+                )
+            duplicate, request_eval = self.learner.put_episode(ep)
+        except EpisodeError as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad episode: {e}")
+        return learner_pb2.EpisodeAck(
+            actor_id=request.actor_id,
+            episode=request.episode,
+            duplicate=duplicate,
+            env_steps=self.learner.env_steps,
+            request_eval=request_eval,
+        )
+
+    def GetWeights(self, request: learner_pb2.GetWeightsRequest, context: grpc.ServicerContext):
+        version, blob = self.learner.weights()
+        if request.have_version == version:
+            return learner_pb2.Weights(version=version)
+        return learner_pb2.Weights(version=version, safetensors=blob)
+
+    def GetInfo(self, request: learner_pb2.LearnerInfoRequest, context: grpc.ServicerContext):
+        lr = self.learner
+        return learner_pb2.LearnerInfo(
+            version=tadpole.__version__,
+            task=self.config.task,
+            prompt=lr.prompt,
+            obs_dim=lr.obs_dim,
+            action_dim=lr.action_dim,
+            env_steps=lr.env_steps,
+            seed_steps=lr.cfg.seed_steps,
+            episode_steps=lr.episode_steps,
+            max_act_batch=self.config.max_act_batch,
+            max_message_bytes=int(self.config.max_message_mb * 2**20),
+        )
+
+
+class LearnerServer:
+    """The learner, its gRPC server (with health) and its training thread."""
+
+    def __init__(self, config: LearnConfig):
+        self.config = config
+        self.learner = Learner(config)
+        self.servicer = LearnerServicer(self.learner, config)
+        size = int(config.max_message_mb * 2**20)
+        self.grpc = grpc.server(
+            futures.ThreadPoolExecutor(32, thread_name_prefix="tadpole-learn"),
+            options=[
+                ("grpc.max_receive_message_length", size),
+                ("grpc.max_send_message_length", size),
+                ("grpc.so_reuseport", 0),
+            ],
+        )
+        learner_pb2_grpc.add_LearnerServiceServicer_to_server(self.servicer, self.grpc)
+        self.health = health.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
+        self._stop = threading.Event()
+        self._trainer = threading.Thread(target=self._train, name="tadpole-train", daemon=True)
+        self.port = 0
+
+    def start(self) -> int:
+        address = f"{self.config.host}:{self.config.port}"
+        self.port = self.grpc.add_insecure_port(address)
+        if self.port == 0:
+            raise OSError(f"could not listen on {address}")
+        self.grpc.start()
+        for name in ("", SERVICE_NAME):
+            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        self._trainer.start()
+        return self.port
+
+    def _train(self) -> None:
+        try:
+            while not self._stop.is_set():
+                if self.learner.updates_due() > 0:
+                    self.learner.train_step()
+                else:
+                    self.learner.wait_for_data(0.2)
+                self.learner.maybe_checkpoint()
+        except Exception:
+            log.exception("the training thread failed; the learner keeps serving, not training")
+
+    def stop(self, grace: float = 2.0) -> None:
+        """Stop serving, finish the current update, write a final checkpoint."""
+        self.health.enter_graceful_shutdown()
+        self.grpc.stop(grace).wait()
+        self.servicer.batcher.close()
+        self._stop.set()
+        with self.learner._new_data:
+            self.learner._new_data.notify_all()
+        self._trainer.join(60)
+        self.learner.checkpoint()
+        self.learner.close()
+
+
+def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
+    server = LearnerServer(config)
+    port = server.start()
+    if config.port_file:
+        tmp = Path(f"{config.port_file}.tmp")
+        tmp.write_text(f"{port}\n")
+        tmp.replace(config.port_file)
+    lr = server.learner
+    print(
+        f"tadpole learn: {config.task} on {config.host}:{port} ({lr.obs_dim}-d states, "
+        f"{lr.action_dim}-d actions, {lr.episode_steps} steps/episode); run folder "
+        f"{config.run_dir}; {lr.log_records} episodes and {lr.env_steps} env steps on record",
+        flush=True,
+    )
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    last = 0.0
+    while not stop.wait(1.0):
+        if time.monotonic() - last > 10:
+            last = time.monotonic()
+            s = lr.status()
+            print(
+                f"tadpole learn: {s['env_steps']:.0f} env steps, {s['episodes']:.0f} episodes, "
+                f"{s['updates']:.0f} updates ({s['updates_per_s']:.1f}/s)",
+                flush=True,
+            )
+    print("tadpole learn: shutting down (final checkpoint)", flush=True)
+    server.stop()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tadpole learn", description=LearnConfig.__doc__)
+    add_arguments(parser, LearnConfig)
+    parser.add_argument("--log-level", default="WARNING")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper())
+    return run(from_args(LearnConfig, args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,83 @@
+"""The learner's episode log: durable, deduplicated, and honest about damage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tadpole.episodes import Episode
+from tadpole.learner.episode_log import EpisodeLog, LogCorrupt
+
+
+def episode(actor: str, number: int, steps: int = 7, obs_dim: int = 5) -> Episode:
+    rng = np.random.default_rng(number)
+    return Episode(
+        actor_id=actor,
+        episode=number,
+        task="cartpole-swingup",
+        prompt="a pole pointing up",
+        obs=rng.standard_normal((steps + 1, obs_dim)).astype(np.float32),
+        action=rng.uniform(-1, 1, (steps, 1)).astype(np.float32),
+        reward=rng.standard_normal(steps).astype(np.float32),
+        text_reward=rng.standard_normal(steps).astype(np.float32),
+        gt_reward=rng.random(steps).astype(np.float32),
+        success=np.zeros(steps, bool),
+        view_rewards=rng.standard_normal((steps, 1)).astype(np.float32),
+    )
+
+
+def same(a: Episode, b: Episode) -> bool:
+    return (a.actor_id, a.episode) == (b.actor_id, b.episode) and all(
+        np.array_equal(getattr(a, k), getattr(b, k)) for k in ("obs", "action", "reward")
+    )
+
+
+def test_round_trip_in_order_across_reopen(tmp_path):
+    eps = [episode("a", 0), episode("b", 0, steps=3), episode("a", 1)]
+    log = EpisodeLog(tmp_path / "episodes.log")
+    assert all(log.append(ep) for ep in eps)
+    log.close()
+    again = EpisodeLog(tmp_path / "episodes.log")
+    back = list(again)
+    assert len(back) == 3 and all(same(x, y) for x, y in zip(eps, back, strict=True))
+    assert (again.episodes, again.steps) == (3, 17)
+    assert ("a", 1) in again and ("b", 1) not in again
+
+
+def test_duplicates_are_dropped_even_after_reopen(tmp_path):
+    log = EpisodeLog(tmp_path / "episodes.log")
+    assert log.append(episode("a", 0))
+    assert not log.append(episode("a", 0))
+    log.close()
+    log = EpisodeLog(tmp_path / "episodes.log")
+    assert not log.append(episode("a", 0))
+    assert log.append(episode("a", 1))
+    assert [ep.episode for ep in log] == [0, 1]
+
+
+def test_a_torn_tail_is_cut_and_the_log_stays_usable(tmp_path):
+    path = tmp_path / "episodes.log"
+    log = EpisodeLog(path)
+    log.append(episode("a", 0))
+    log.append(episode("a", 1))
+    log.close()
+    whole = path.stat().st_size
+    with open(path, "r+b") as f:  # a crash in the middle of writing the last record
+        f.truncate(whole - 10)
+    log = EpisodeLog(path)
+    assert [ep.episode for ep in log] == [0]
+    assert log.append(episode("a", 1))  # the unacknowledged episode is resent and stored
+    assert [ep.episode for ep in log] == [0, 1]
+
+
+def test_damage_in_the_middle_is_an_error_not_silent_loss(tmp_path):
+    path = tmp_path / "episodes.log"
+    log = EpisodeLog(path)
+    for i in range(3):
+        log.append(episode("a", i))
+    log.close()
+    data = bytearray(path.read_bytes())
+    data[40] ^= 0xFF  # inside the first record's payload
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogCorrupt, match="checksum"):
+        EpisodeLog(path)
