@@ -1,0 +1,578 @@
+"""`tadpole run`: the whole system as local processes on loopback, from one config.
+
+It starts `reward_replicas` reward servers, the learner and `actors` actor processes, shows
+live progress, and leaves a run folder:
+
+    RUN_DIR/run.json          the resolved config (what `--resume` reads back)
+    RUN_DIR/metrics.csv       one row per episode (train and eval), written by the learner
+    RUN_DIR/tensorboard/      TensorBoard events
+    RUN_DIR/checkpoint/       the learner's latest checkpoint; episodes.log its episode log
+    RUN_DIR/videos/           evaluation videos (mp4)
+    RUN_DIR/plot.png          text reward and ground-truth return over env steps
+    RUN_DIR/logs/*.log        each process's output
+
+Ctrl-C (or SIGTERM) stops the actors first (each drops or finishes its in-flight episode and
+flushes what the learner has not acknowledged), then the learner (final checkpoint), then the
+reward servers. Children also get SIGTERM if this process dies (PR_SET_PDEATHSIG), so nothing
+is orphaned. `tadpole run --resume RUN_DIR` continues a run where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import ctypes
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from tadpole.config import add_arguments, from_args
+
+TOY_MODEL = Path(__file__).resolve().parent.parent / "models" / "toy-cartpole"
+"""The toy text-to-image model the project trains and ships (see `tadpole train-toy-model`)."""
+SD_IMAGE_MODEL = "stabilityai/stable-diffusion-2-1-base"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """`tadpole run`: reward server(s), a learner and actors as local processes."""
+
+    task: str = field(default="cartpole-swingup", metadata={"help": "task to learn"})
+    prompt: str | None = field(
+        default=None, metadata={"help": "text prompt (unset: the scorer's or task's default)"}
+    )
+    steps: int = field(default=3000, metadata={"help": "environment steps to train for"})
+    scorer: Literal["auto", "mock", "diffusion"] = field(
+        default="auto",
+        metadata={
+            "help": "auto: real weights when present, else the shipped toy model for "
+            "cartpole, else the mock scorer (it says which and why)"
+        },
+    )
+    model: str | None = field(
+        default=None, metadata={"help": "diffusers folder or Hub id for the diffusion scorer"}
+    )
+    variant: str | None = field(
+        default=None,
+        metadata={"help": "reward variant (paper, rec, contrastive; unset: the scorer's default)"},
+    )
+    negative_prompt: str | None = field(
+        default=None, metadata={"help": "negative prompt for the contrastive variant"}
+    )
+    actors: int = field(default=2, metadata={"help": "actor processes"})
+    envs_per_actor: int = field(default=1, metadata={"help": "envs stepped in lockstep per actor"})
+    reward_replicas: int = field(
+        default=1, metadata={"help": "reward servers, balanced round-robin by the actors"}
+    )
+    preset: str | None = field(
+        default=None,
+        metadata={"help": "TD-MPC preset (unset: cpu-small without a GPU, else by task)"},
+    )
+    set: list[str] = field(
+        default_factory=list, metadata={"help": "TD-MPC overrides KEY=VALUE (see tadpole learn)"}
+    )
+    render_size: int | None = field(
+        default=None, metadata={"help": "frame side (unset: 64 on CPU, the task's size on GPU)"}
+    )
+    render_quality: Literal["paper", "fast"] | None = field(
+        default=None, metadata={"help": "render quality (unset: fast on CPU, paper on GPU)"}
+    )
+    eval_every: int = field(
+        default=10, metadata={"help": "an evaluation episode every N training episodes"}
+    )
+    checkpoint_every: int = field(
+        default=1000, metadata={"help": "learner checkpoint every N env steps"}
+    )
+    device: str = field(default="auto", metadata={"help": "device for scorer and learner"})
+    seed: int = field(default=0, metadata={"help": "seed of everything"})
+    run_dir: str | None = field(
+        default=None, metadata={"help": "run folder (unset: runs/TASK-YYYYmmdd-HHMMSS)"}
+    )
+    resume: str | None = field(
+        default=None, metadata={"help": "continue the run in this folder (its run.json)"}
+    )
+    progress: bool = field(default=True, metadata={"help": "show a live progress bar"})
+    start_timeout_s: float = field(
+        default=300.0, metadata={"help": "how long a process may take to become ready"}
+    )
+
+
+@dataclass
+class Plan:
+    """What will be started, after `auto` choices are made; saved as run.json."""
+
+    config: dict[str, Any]
+    scorer: str
+    model: str | None
+    why: str
+    device: str
+    preset: str
+    render_size: int | None
+    render_quality: str
+    incarnation: int = 0  # bumped on every resume: actor ids stay unique across restarts
+    first_episode: dict[str, int] = field(default_factory=dict)
+
+
+def _has_cuda() -> bool:
+    try:
+        import torch
+
+        return bool(torch.cuda.is_available())
+    except ImportError:
+        return False
+
+
+def _model_present(model: str) -> bool:
+    from tadpole.server.models import ModelNotFoundError, resolve_model_dir
+
+    try:
+        resolve_model_dir(model)
+        return True
+    except ModelNotFoundError:
+        return False
+
+
+def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
+    """(scorer, model, why) for the config; `auto` prefers real weights, then the toy model."""
+    if config.scorer == "mock":
+        return "mock", None, "asked for (--scorer mock)"
+    if config.scorer == "diffusion" or config.model:
+        model = config.model or (
+            str(TOY_MODEL) if config.task.startswith("cartpole") else SD_IMAGE_MODEL
+        )
+        return "diffusion", model, "asked for (--scorer diffusion / --model)"
+    if config.task.startswith("cartpole") and (TOY_MODEL / "model_index.json").exists():
+        return (
+            "diffusion",
+            str(TOY_MODEL),
+            (
+                "the project's toy cartpole model (trained on rendered cartpole frames, ships in "
+                "models/toy-cartpole) fits this task and runs on a CPU"
+            ),
+        )
+    if _model_present(SD_IMAGE_MODEL):
+        why = f"{SD_IMAGE_MODEL} is in the local Hugging Face cache"
+        if not cuda:
+            why += " (no GPU: this will be slow)"
+        return "diffusion", SD_IMAGE_MODEL, why
+    return (
+        "mock",
+        None,
+        (
+            f"no diffusion weights found ({SD_IMAGE_MODEL} is not in the local Hugging Face "
+            f"cache and no toy model fits {config.task}): the mock scorer stands in; get real "
+            f"weights with `hf download {SD_IMAGE_MODEL}`"
+        ),
+    )
+
+
+def make_plan(config: RunConfig) -> Plan:
+    cuda = _has_cuda()
+    scorer, model, why = choose_scorer(config, cuda)
+    device = config.device if config.device != "auto" else ("cuda" if cuda else "cpu")
+    preset = config.preset or ("cpu-small" if device == "cpu" else "")
+    return Plan(
+        config=dataclasses.asdict(config),
+        scorer=scorer,
+        model=model,
+        why=why,
+        device=device,
+        preset=preset,
+        render_size=config.render_size or (64 if device == "cpu" else None),
+        render_quality=config.render_quality or ("fast" if device == "cpu" else "paper"),
+    )
+
+
+# --- processes -----------------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """Runs in the child before exec: SIGTERM it when the parent dies (Linux)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    os.setpgrp()  # a terminal's Ctrl-C reaches the runner only; it stops children in order
+
+
+class Child:
+    """One supervised process with its log file and (optional) port file."""
+
+    def __init__(self, name: str, argv: list[str], run_dir: Path, port_file: Path | None = None):
+        self.name = name
+        self.argv = argv
+        self.log_path = run_dir / "logs" / f"{name}.log"
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self.port_file = port_file
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        if self.port_file is not None:
+            self.port_file.unlink(missing_ok=True)
+        log = open(self.log_path, "ab")  # noqa: SIM115 - the child holds it
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1"}
+        self.proc = subprocess.Popen(
+            self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent
+        )
+        log.close()
+
+    def port(self, timeout_s: float) -> int:
+        """Wait for the child's port file (it is written once the child listens)."""
+        assert self.port_file is not None
+        until = time.monotonic() + timeout_s
+        while time.monotonic() < until:
+            if self.port_file.exists():
+                return int(self.port_file.read_text())
+            self.check()
+            time.sleep(0.05)
+        raise TimeoutError(f"{self.name} did not listen within {timeout_s:.0f} s")
+
+    def check(self) -> None:
+        """Raise if the child has exited unexpectedly."""
+        assert self.proc is not None
+        code = self.proc.poll()
+        if code is not None:
+            raise ChildFailed(self, code)
+
+    def stop(self, timeout_s: float = 30.0) -> int | None:
+        """SIGTERM, wait, then SIGKILL. Returns the exit code."""
+        if self.proc is None or self.proc.poll() is not None:
+            return None if self.proc is None else self.proc.returncode
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+class ChildFailed(RuntimeError):
+    def __init__(self, child: Child, code: int):
+        super().__init__(
+            f"{child.name} exited with code {code}; last lines of {child.log_path}:\n{child.tail()}"
+        )
+        self.child = child
+
+
+def _py(*args: str) -> list[str]:
+    return [sys.executable, *args]
+
+
+class Run:
+    """Starts, watches and stops the processes of one run."""
+
+    def __init__(self, plan: Plan, run_dir: Path):
+        self.plan = plan
+        self.cfg = RunConfig(**plan.config)
+        self.run_dir = run_dir
+        self.ports = run_dir / "ports"
+        self.ports.mkdir(parents=True, exist_ok=True)
+        self.servers: list[Child] = []
+        self.learner: Child | None = None
+        self.actors: list[Child] = []
+        self.stopping = threading.Event()
+
+    # -- start ------------------------------------------------------------------------------
+
+    def server_argv(self, i: int) -> list[str]:
+        p = self.plan
+        port_file = str(self.ports / f"reward-{i}")
+        argv = _py("-m", "tadpole", "serve", "--port", "0", "--port-file", port_file,
+                   "--scorer", p.scorer, "--device", p.device)  # fmt: skip
+        if p.model:
+            argv += ["--model", p.model]
+        if self.cfg.variant:
+            argv += ["--variant", self.cfg.variant]
+        return argv
+
+    def learner_argv(self) -> list[str]:
+        c = self.cfg
+        argv = _py("-m", "tadpole.learner.process", "--task", c.task, "--run-dir",
+                   str(self.run_dir), "--port", "0", "--port-file", str(self.ports / "learner"),
+                   "--device", self.plan.device, "--seed", str(c.seed), "--eval-every",
+                   str(c.eval_every), "--checkpoint-every", str(c.checkpoint_every))  # fmt: skip
+        if self.plan.preset:
+            argv += ["--preset", self.plan.preset]
+        if c.set:
+            argv += ["--set", *c.set]
+        if c.prompt:
+            argv += ["--prompt", c.prompt]
+        return argv
+
+    def actor_id(self, i: int) -> str:
+        return f"actor-{i}" + (f".r{self.plan.incarnation}" if self.plan.incarnation else "")
+
+    def actor_argv(self, i: int, reward: str, learner: str) -> list[str]:
+        c, p = self.cfg, self.plan
+        argv = _py("-m", "tadpole.actor.process", "--env", c.task, "--reward-server", reward,
+                   "--learner", learner, "--num-envs", str(c.envs_per_actor),
+                   "--seed", str(c.seed * 1000 + 17 * i + 100_000 * p.incarnation),
+                   "--actor-id", self.actor_id(i), "--render-quality", p.render_quality,
+                   "--eval-dir", str(self.run_dir / "videos"), "--max-backlog",
+                   str(max(8, c.envs_per_actor)), "--log-every-s", "0")  # fmt: skip
+        if p.render_size:
+            argv += ["--render-size", str(p.render_size)]
+        if c.prompt:
+            argv += ["--prompt", c.prompt]
+        return argv
+
+    def start(self) -> None:
+        import grpc
+
+        from tadpole.health import wait_serving
+
+        timeout = self.cfg.start_timeout_s
+        for i in range(self.cfg.reward_replicas):
+            child = Child(
+                f"reward-{i}", self.server_argv(i), self.run_dir, self.ports / f"reward-{i}"
+            )
+            child.start()
+            self.servers.append(child)
+        self.learner = Child("learner", self.learner_argv(), self.run_dir, self.ports / "learner")
+        self.learner.start()
+        addresses = [f"127.0.0.1:{s.port(timeout)}" for s in self.servers]
+        for s, address in zip(self.servers, addresses, strict=True):
+            with grpc.insecure_channel(address) as channel:
+                self._wait(
+                    lambda: wait_serving(channel, "tadpole.v1.RewardService", 1.0), s, timeout
+                )
+        learner = f"127.0.0.1:{self.learner.port(timeout)}"
+        self.reward_address = ",".join(addresses)
+        self.learner_address = learner
+        for i in range(self.cfg.actors):
+            child = Child(
+                self.actor_id(i), self.actor_argv(i, self.reward_address, learner), self.run_dir
+            )
+            child.start()
+            self.actors.append(child)
+
+    def _wait(self, probe, child: Child, timeout: float) -> None:
+        until = time.monotonic() + timeout
+        while True:
+            try:
+                probe()
+                return
+            except TimeoutError:
+                child.check()
+                if time.monotonic() > until:
+                    raise TimeoutError(f"{child.name} not ready within {timeout:.0f} s") from None
+
+    # -- watch ------------------------------------------------------------------------------
+
+    def learner_steps(self) -> int:
+        import grpc
+
+        from tadpole.protos import learner_pb2, learner_pb2_grpc
+
+        with grpc.insecure_channel(self.learner_address) as channel:
+            info = learner_pb2_grpc.LearnerServiceStub(channel).GetInfo(
+                learner_pb2.LearnerInfoRequest(), timeout=5.0
+            )
+        return int(info.env_steps)
+
+    def check(self) -> None:
+        for child in [*self.servers, *([self.learner] if self.learner else []), *self.actors]:
+            child.check()
+
+    def eval_episode(self) -> int:
+        """One final evaluation episode (deterministic actions, a video), run to its end."""
+        p = self.plan
+        argv = self.actor_argv(len(self.actors), self.reward_address, self.learner_address)
+        argv[argv.index("--actor-id") + 1] = f"eval.r{p.incarnation}"
+        argv += ["--eval-only", "--episodes", "1"]
+        child = Child(f"eval-r{p.incarnation}", argv, self.run_dir)
+        child.start()
+        assert child.proc is not None
+        code = child.proc.wait()
+        if code != 0:
+            raise ChildFailed(child, code)
+        return code
+
+    # -- stop -------------------------------------------------------------------------------
+
+    def stop(self) -> dict[str, int | None]:
+        """Actors first (they flush to the learner), then the learner, then the servers."""
+        codes: dict[str, int | None] = {}
+        for group in (self.actors, [self.learner] if self.learner else [], self.servers):
+            for child in group:
+                if child.proc is not None and child.proc.poll() is None:
+                    child.proc.send_signal(signal.SIGTERM)
+            for child in group:
+                codes[child.name] = child.stop(60.0)
+        return codes
+
+
+# --- progress, metrics, plot ---------------------------------------------------------------
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, str]]:
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _mean(rows: list[dict[str, str]], key: str, last: int = 10) -> float:
+    values = [float(r[key]) for r in rows[-last:] if r.get(key) not in (None, "")]
+    return sum(values) / len(values) if values else float("nan")
+
+
+def plot(run_dir: Path) -> Path | None:
+    """Text reward and ground-truth return per episode over env steps, as RUN_DIR/plot.png."""
+    rows = read_metrics(run_dir)
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    for ax, key, title in (
+        (axes[0], "text_return", "text reward per episode"),
+        (axes[1], "gt_return", "ground-truth return per episode"),
+    ):
+        for kind, style in (("train", "o"), ("eval", "s")):
+            sel = [r for r in rows if r["kind"] == kind]
+            if sel:
+                ax.plot([int(float(r["env_steps"])) for r in sel], [float(r[key]) for r in sel],
+                        style, ms=3 if kind == "train" else 6, label=kind)  # fmt: skip
+        ax.set_title(title)
+        ax.set_xlabel("env steps received by the learner")
+        ax.legend()
+    out = run_dir / "plot.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _progress(run: Run, total: int, start_steps: int):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=min(start_steps, total), unit="step", dynamic_ncols=True,
+               disable=not run.cfg.progress)  # fmt: skip
+    views = 1
+    t0, s0 = time.monotonic(), start_steps
+
+    def update(steps: int) -> None:
+        rows = [r for r in read_metrics(run.run_dir) if r["kind"] == "train"]
+        rate = (steps - s0) / max(time.monotonic() - t0, 1e-6)
+        text, gt = _mean(rows, "text_return"), _mean(rows, "gt_return")
+        bar.set_postfix_str(
+            f"episodes {len(rows)} | frames/s {rate * views:.0f} | "
+            f"text reward {text:.2f} | gt return {gt:.1f}",
+            refresh=False,
+        )
+        bar.n = min(steps, total)
+        bar.refresh()
+
+    return bar, update
+
+
+def execute(plan: Plan, run_dir: Path) -> int:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "run.json").write_text(json.dumps(dataclasses.asdict(plan), indent=2) + "\n")
+    cfg = RunConfig(**plan.config)
+    what = plan.scorer + (f" ({plan.model})" if plan.model else "")
+    print(f"tadpole run: {cfg.task} for {cfg.steps} env steps; run folder {run_dir}", flush=True)
+    print(f"tadpole run: scorer {what}: {plan.why}", flush=True)
+    if plan.preset == "cpu-small":
+        print(
+            "tadpole run: TD-MPC preset cpu-small (a small CPU preset, not the paper's)", flush=True
+        )
+    run = Run(plan, run_dir)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        run.start()
+        steps = run.learner_steps()
+        bar, update = _progress(run, cfg.steps, steps)
+        while steps < cfg.steps and not stop.wait(1.0):
+            run.check()
+            steps = run.learner_steps()
+            update(steps)
+        bar.close()
+        if not stop.is_set():
+            print("tadpole run: training steps done; one evaluation episode", flush=True)
+            for actor in run.actors:  # stop training first so evaluation sees the final model
+                actor.stop(60.0)
+            run.eval_episode()
+        else:
+            print("\ntadpole run: interrupted; stopping cleanly", flush=True)
+            code = 130
+    except (ChildFailed, TimeoutError) as e:
+        print(f"tadpole run: {e}", file=sys.stderr, flush=True)
+        code = 1
+    finally:
+        codes = run.stop()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    bad = {name: c for name, c in codes.items() if c not in (0, None)}
+    if bad and code == 0:
+        print(f"tadpole run: processes exited uncleanly: {bad}", file=sys.stderr)
+        code = 1
+    out = plot(run_dir)
+    rows = read_metrics(run_dir)
+    evals = [r for r in rows if r["kind"] == "eval"]
+    videos = sorted((run_dir / "videos").glob("*.mp4")) if (run_dir / "videos").exists() else []
+    print(
+        f"tadpole run: {len(rows) - len(evals)} training and {len(evals)} evaluation episodes; "
+        f"last eval gt return {float(evals[-1]['gt_return']) if evals else float('nan'):.1f}; "
+        f"plot {out}; {len(videos)} videos in {run_dir / 'videos'}",
+        flush=True,
+    )
+    return code
+
+
+def resume_plan(run_dir: Path, config: RunConfig, argv_steps: bool) -> Plan:
+    doc = json.loads((run_dir / "run.json").read_text())
+    plan = Plan(**doc)
+    plan.incarnation += 1
+    if argv_steps:
+        plan.config["steps"] = config.steps
+    return plan
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tadpole run", description=RunConfig.__doc__)
+    add_arguments(parser, RunConfig)
+    args = parser.parse_args(argv)
+    return run_from_args(args, argv if argv is not None else sys.argv[1:])
+
+
+def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
+    config = from_args(RunConfig, args)
+    if config.resume:
+        run_dir = Path(config.resume)
+        if not (run_dir / "run.json").exists():
+            print(f"tadpole run: {run_dir} has no run.json to resume", file=sys.stderr)
+            return 2
+        plan = resume_plan(run_dir, config, "--steps" in argv)
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir = Path(config.run_dir or f"runs/{config.task}-{stamp}")
+        if (run_dir / "run.json").exists():
+            print(f"tadpole run: {run_dir} holds a run; use --resume {run_dir}", file=sys.stderr)
+            return 2
+        plan = make_plan(config)
+    return execute(plan, run_dir)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
