@@ -39,6 +39,8 @@ from tadpole.config import add_arguments, from_args
 TOY_MODEL = Path(__file__).resolve().parent.parent / "models" / "toy-cartpole"
 """The toy text-to-image model the project trains and ships (see `tadpole train-toy-model`)."""
 SD_IMAGE_MODEL = "stabilityai/stable-diffusion-2-1-base"
+MAX_RESTARTS = 3
+"""Unexpected exits of one process that the run survives by restarting it."""
 
 
 @dataclass(frozen=True)
@@ -213,6 +215,8 @@ class Child:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.port_file = port_file
         self.proc: subprocess.Popen[bytes] | None = None
+        self.restarts = 0
+        self.bound_port = 0
 
     def start(self) -> None:
         if self.port_file is not None:
@@ -223,6 +227,17 @@ class Child:
             self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent
         )
         log.close()
+        (self.log_path.parent / f"{self.name}.pid").write_text(f"{self.proc.pid}\n")
+
+    def restart(self) -> None:
+        """Start again after an unexpected exit: on the same port, or as a new actor id."""
+        self.restarts += 1
+        if self.bound_port and "--port" in self.argv:
+            self.argv[self.argv.index("--port") + 1] = str(self.bound_port)
+        if "--actor-id" in self.argv:  # a new actor id: its unsent episodes died with it
+            i = self.argv.index("--actor-id") + 1
+            self.argv[i] = f"{self.argv[i].split('~')[0]}~{self.restarts}"
+        self.start()
 
     def port(self, timeout_s: float) -> int:
         """Wait for the child's port file (it is written once the child listens)."""
@@ -230,7 +245,8 @@ class Child:
         until = time.monotonic() + timeout_s
         while time.monotonic() < until:
             if self.port_file.exists():
-                return int(self.port_file.read_text())
+                self.bound_port = int(self.port_file.read_text())
+                return self.bound_port
             self.check()
             time.sleep(0.05)
         raise TimeoutError(f"{self.name} did not listen within {timeout_s:.0f} s")
@@ -285,6 +301,7 @@ class Run:
         self.learner: Child | None = None
         self.actors: list[Child] = []
         self.stopping = threading.Event()
+        self._steps = 0
 
     # -- start ------------------------------------------------------------------------------
 
@@ -374,19 +391,36 @@ class Run:
     # -- watch ------------------------------------------------------------------------------
 
     def learner_steps(self) -> int:
+        """Env steps the learner holds (the last known count while it restarts)."""
         import grpc
 
         from tadpole.protos import learner_pb2, learner_pb2_grpc
 
-        with grpc.insecure_channel(self.learner_address) as channel:
-            info = learner_pb2_grpc.LearnerServiceStub(channel).GetInfo(
-                learner_pb2.LearnerInfoRequest(), timeout=5.0
-            )
-        return int(info.env_steps)
+        try:
+            with grpc.insecure_channel(self.learner_address) as channel:
+                info = learner_pb2_grpc.LearnerServiceStub(channel).GetInfo(
+                    learner_pb2.LearnerInfoRequest(), timeout=5.0
+                )
+            self._steps = int(info.env_steps)
+        except grpc.RpcError:
+            pass
+        return self._steps
 
     def check(self) -> None:
+        """Restart a child that died (same port; an actor under a new id), up to a limit."""
         for child in [*self.servers, *([self.learner] if self.learner else []), *self.actors]:
-            child.check()
+            assert child.proc is not None
+            code = child.proc.poll()
+            if code is None:
+                continue
+            if child.restarts >= MAX_RESTARTS:
+                raise ChildFailed(child, code)
+            print(
+                f"tadpole run: {child.name} exited with code {code}; restarting it "
+                f"({child.restarts + 1} of {MAX_RESTARTS})",
+                flush=True,
+            )
+            child.restart()
 
     def eval_episode(self) -> int:
         """One final evaluation episode (deterministic actions, a video), run to its end."""
