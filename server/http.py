@@ -12,6 +12,10 @@ the answer in the request's encoding. Bad input gets a status with a one-line re
 - `GET /metrics`: Prometheus text, from a per-`Metrics` registry.
 - `GET /docs`, `/openapi.json`: the OpenAPI description of all of the above.
 
+With a token (`create_app(..., token=...)`), `/v1/score` and `/v1/info` need
+`Authorization: Bearer <token>` (else 401); health, metrics and the docs stay open (see
+`tadpole.server.auth` for why). `HttpServer` serves HTTPS given a certificate and key.
+
 Nothing on this endpoint is ever unpickled; msgpack is unpacked with size limits and no ext
 types.
 """
@@ -31,7 +35,7 @@ from typing import Annotated, Any, Literal
 
 import msgpack
 import uvicorn
-from fastapi import FastAPI, Header, Query, Request
+from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
@@ -50,6 +54,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 import tadpole
+from tadpole.server.auth import http_token_guard, read_tls_files
 from tadpole.server.batcher import BatcherClosed, DeadlineExpired, QueueFull
 from tadpole.server.requests import InvalidRequest
 from tadpole.server.scorer import FrameTerms, ScoreJob
@@ -189,6 +194,15 @@ class _ScoreRequestFields(_Strict):
     noise_samples: UInt32 = Field(
         default=0, description="Noise draws per frame, averaged; 0: the server default."
     )
+    variant: str | None = Field(
+        default=None,
+        description="Reward variant: paper (the paper's weighted sum), rec (symlog(w_rec * rec)) "
+        "or contrastive (symlog(w_rec * (rec - rec_negative))); absent or empty: server default.",
+    )
+    negative_prompt: str | None = Field(
+        default=None,
+        description="The contrastive variant's other prompt (required there, refused otherwise).",
+    )
 
 
 class ScoreRequestJson(_ScoreRequestFields):
@@ -216,6 +230,10 @@ class ScoreResponse(BaseModel):
     seeds: list[UInt64] = Field(description="The seeds used (the request's or the server's).")
     timesteps: list[int] = Field(
         description="The noise level each frame was scored at (its first draw)."
+    )
+    rec_negative: list[float] = Field(
+        default_factory=list,
+        description="rec under the negative prompt (contrastive variant only, else empty).",
     )
 
 
@@ -256,6 +274,7 @@ class Info(BaseModel):
     noise_range: NoiseRange
     noise_samples: int
     limits: InfoLimits
+    variant: str = Field(description="Default reward variant: paper | rec | contrastive.")
 
 
 # --- decoding ------------------------------------------------------------------------------
@@ -341,6 +360,8 @@ def _to_job(body: bytes, encoding: Encoding, core: ScoringCore) -> ScoreJob:
             w_align=request.w_align,
             w_rec=request.w_rec,
             noise_samples=request.noise_samples,
+            variant=request.variant,
+            negative_prompt=request.negative_prompt,
         )
     except InvalidRequest as e:
         raise _Reject(422, str(e)) from None
@@ -380,6 +401,7 @@ def _encode(terms: FrameTerms, job: ScoreJob, encoding: Encoding) -> bytes:
         "rec": terms.rec.tolist(),
         "seeds": job.seeds.tolist(),
         "timesteps": terms.timesteps.tolist(),
+        "rec_negative": [] if terms.rec_negative is None else terms.rec_negative.tolist(),
     }
     if encoding == "msgpack":
         return msgpack.packb(payload, use_bin_type=True)
@@ -481,10 +503,17 @@ _SCORE_BODY = {
 
 
 def create_app(
-    core: Callable[[], ScoringCore | None], *, metrics: Metrics | None = None
+    core: Callable[[], ScoringCore | None],
+    *,
+    metrics: Metrics | None = None,
+    token: str | None = None,
 ) -> FastAPI:
-    """The HTTP app around `core()` (None while the model loads), sharing its batcher."""
+    """The HTTP app around `core()` (None while the model loads), sharing its batcher.
+
+    With `token`, scoring and info need it as a bearer token (401 otherwise).
+    """
     metrics = metrics if metrics is not None else Metrics()
+    guard, unauthorized = _token_guard(token, metrics)
     app = FastAPI(
         title="TADPoLe reward service",
         version=tadpole.__version__,
@@ -523,9 +552,10 @@ def create_app(
     @app.post(
         "/v1/score",
         response_model=ScoreResponse,
-        responses=_ERRORS,
+        responses={**_ERRORS, **unauthorized},
         openapi_extra=_SCORE_BODY,
         summary="Score frames against a prompt",
+        dependencies=guard,
     )
     async def score(
         request: Request,
@@ -582,7 +612,12 @@ def create_app(
         finally:
             metrics.observe_request("http", str(status), time.perf_counter() - started, frames)
 
-    @app.get("/v1/info", response_model=Info, responses={503: _ERRORS[503]})
+    @app.get(
+        "/v1/info",
+        response_model=Info,
+        responses={503: _ERRORS[503], **unauthorized},
+        dependencies=guard,
+    )
     async def info() -> Response:
         """Models, defaults, limits and version (gRPC `GetInfo`)."""
         c = current()
@@ -630,16 +665,50 @@ def create_app(
     return app
 
 
+def _token_guard(token: str | None, metrics: Metrics) -> tuple[list[Any], dict[int | str, Any]]:
+    """The route dependencies and OpenAPI responses of the token check (none without one)."""
+    if token is None:
+        return [], {}
+
+    def rejected(path: str) -> None:
+        if path == "/v1/score":
+            metrics.observe_request("http", "401", 0.0, 0)
+
+    responses: dict[int | str, Any] = {
+        401: {"model": Error, "description": "Missing or wrong bearer token"}
+    }
+    return [Depends(http_token_guard(token, on_reject=rejected))], responses
+
+
 # --- serving -------------------------------------------------------------------------------
 
 
 class HttpServer:
-    """uvicorn in a background thread; `start()` returns the bound port (port 0 picks one)."""
+    """uvicorn in a background thread; `start()` returns the bound port (port 0 picks one).
 
-    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0, *, grace_s: int = 2):
+    With `tls_cert` and `tls_key` (PEM files) it serves HTTPS.
+    """
+
+    def __init__(
+        self,
+        app: FastAPI,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        grace_s: int = 2,
+        tls_cert: str | None = None,
+        tls_key: str | None = None,
+    ):
         self.host = host
+        self.scheme = "http" if read_tls_files(tls_cert, tls_key) is None else "https"
         config = uvicorn.Config(
-            app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=grace_s
+            app,
+            host=host,
+            port=port,
+            log_level="warning",
+            timeout_graceful_shutdown=grace_s,
+            ssl_certfile=tls_cert,
+            ssl_keyfile=tls_key,
         )
         self.server = uvicorn.Server(config)
         self._thread: threading.Thread | None = None

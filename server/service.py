@@ -3,7 +3,8 @@
 The servicer decodes and validates (`tadpole.server.requests`), submits to the batcher and
 encodes; bad input gets INVALID_ARGUMENT with a one-line reason, never a traceback. The server
 listens before the model is loaded; `grpc.health.v1` says SERVING only once it is loaded and
-warmed up. Server reflection is on.
+warmed up. Server reflection is on. An optional shared token guards RewardService and TLS
+is optional (`tadpole.server.auth`); health and reflection stay open.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
 from tadpole.protos import reward_pb2, reward_pb2_grpc
+from tadpole.server.auth import TokenInterceptor, server_credentials
 from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import Defaults, InvalidRequest, Limits, parse_score_request
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, FrameTerms, ScoreJob, Scorer
@@ -38,6 +40,9 @@ class RequestMetrics(Protocol):
 
 
 SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
+
+NO_DEADLINE_S = 1e8
+"""gRPC reports a call without a deadline as ~infinite time left; beyond this means none."""
 
 
 @dataclass(frozen=True)
@@ -90,11 +95,31 @@ class ServeConfig:
     noise_samples: int = field(
         default=1, metadata={"help": "default noise draws averaged per frame"}
     )
+    variant: Literal["paper", "rec", "contrastive"] = field(
+        default="paper",
+        metadata={
+            "help": "default reward variant: paper (the paper's weighted sum), rec "
+            "(symlog(w_rec*rec)), contrastive (symlog(w_rec*(rec-rec_negative)); requests "
+            "must then send a negative_prompt)"
+        },
+    )
     max_request_frames: int = field(default=256, metadata={"help": "frames per request"})
     max_frame_side: int = field(default=2048, metadata={"help": "pixels per frame side"})
     max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
     threads: int = field(default=64, metadata={"help": "gRPC worker threads"})
     warmup: bool = field(default=True, metadata={"help": "score a dummy batch before SERVING"})
+    token: str | None = field(
+        default=None,
+        repr=False,
+        metadata={
+            "help": "shared bearer token that scoring needs on both protocols (health stays "
+            "open); unset: read TADPOLE_TOKEN, which unlike a flag does not show in ps"
+        },
+    )
+    tls_cert: str | None = field(
+        default=None, metadata={"help": "PEM certificate chain: serve gRPC and HTTP over TLS"}
+    )
+    tls_key: str | None = field(default=None, metadata={"help": "PEM private key for --tls-cert"})
 
     @property
     def limits(self) -> Limits:
@@ -109,6 +134,7 @@ class ServeConfig:
             w_align=self.w_align,
             w_rec=self.w_rec,
             noise_samples=self.noise_samples,
+            variant=self.variant,
         )
 
     @property
@@ -182,6 +208,7 @@ class ScoringCore:
             w_rec=c.w_rec,
             noise_range=reward_pb2.NoiseRange(low=c.noise_range[0], high=c.noise_range[1]),
             noise_samples=c.noise_samples,
+            variant=c.variant,
             limits=reward_pb2.Limits(
                 max_batch=c.max_batch,
                 max_request_frames=c.max_request_frames,
@@ -242,10 +269,14 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
                 w_align=request.w_align if request.HasField("w_align") else None,
                 w_rec=request.w_rec if request.HasField("w_rec") else None,
                 noise_samples=request.noise_samples,
+                variant=request.variant,
+                negative_prompt=request.negative_prompt,
             )
         except InvalidRequest as e:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
         remaining = context.time_remaining()
+        if remaining is not None and remaining > NO_DEADLINE_S:  # no deadline: ~infinite
+            remaining = None
         deadline = None if remaining is None else time.monotonic() + remaining
         try:
             future = core.submit(job, deadline)
@@ -267,6 +298,7 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
             rec=terms.rec.tolist(),
             seeds=job.seeds.tolist(),
             timesteps=terms.timesteps.tolist(),
+            rec_negative=[] if terms.rec_negative is None else terms.rec_negative.tolist(),
         )
 
     def GetInfo(self, request: reward_pb2.GetInfoRequest, context: grpc.ServicerContext):
@@ -293,6 +325,7 @@ class RewardServer:
         self.load_error: BaseException | None = None
         self._loaded = threading.Event()
         self.health = health.HealthServicer()
+        self._credentials = server_credentials(config.tls_cert, config.tls_key)
         opts = [
             ("grpc.max_receive_message_length", config.max_message_bytes),
             ("grpc.max_send_message_length", config.max_message_bytes),
@@ -301,6 +334,7 @@ class RewardServer:
         self.grpc = grpc.server(
             futures.ThreadPoolExecutor(config.threads, thread_name_prefix="tadpole-rpc"),
             options=opts,
+            interceptors=self._interceptors(),
         )
         reward_pb2_grpc.add_RewardServiceServicer_to_server(
             RewardServicer(lambda: self.core, metrics), self.grpc
@@ -316,6 +350,17 @@ class RewardServer:
             pass
         self.port = 0
 
+    def _interceptors(self) -> list[grpc.ServerInterceptor]:
+        """The token check on RewardService when a token is set (health, reflection: open)."""
+        if self.config.token is None:
+            return []
+
+        def rejected(method: str) -> None:
+            if self.metrics is not None and method.endswith("/Score"):
+                self.metrics.observe_request("grpc", "UNAUTHENTICATED", 0.0, 0)
+
+        return [TokenInterceptor(self.config.token, {SERVICE_NAME}, on_reject=rejected)]
+
     def _set_health(self, status) -> None:
         self.health.set("", status)
         self.health.set(SERVICE_NAME, status)
@@ -323,7 +368,10 @@ class RewardServer:
     def start(self) -> int:
         """Listen, then load the scorer in the background. Returns the bound port."""
         address = f"{self.config.host}:{self.config.port}"
-        self.port = self.grpc.add_insecure_port(address)
+        if self._credentials is None:
+            self.port = self.grpc.add_insecure_port(address)
+        else:
+            self.port = self.grpc.add_secure_port(address, self._credentials)
         if self.port == 0:
             raise OSError(f"could not listen on {address}")
         self.grpc.start()

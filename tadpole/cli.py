@@ -13,17 +13,29 @@ from tadpole.config import add_arguments, from_args
 
 
 def _serve(args: argparse.Namespace) -> int:
+    import dataclasses
+    import os
+
+    from tadpole.server.auth import TOKEN_ENV, validate_token
     from tadpole.server.models import ModelNotFoundError, offline
     from tadpole.server.service import RewardServer, ServeConfig
 
     offline()
     config = from_args(ServeConfig, args)
+    if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
+        config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
     metrics = None
     if config.http_port is not None:
         from tadpole.server.http import Metrics
 
         metrics = Metrics()
-    server = RewardServer(config, metrics=metrics)
+    try:
+        if config.token is not None:
+            validate_token(config.token)
+        server = RewardServer(config, metrics=metrics)
+    except ValueError as e:
+        print(f"tadpole serve: {e}", file=sys.stderr)
+        return 2
     port = server.start()
     what = config.model if config.scorer == "diffusion" else "mock"
     print(
@@ -31,16 +43,25 @@ def _serve(args: argparse.Namespace) -> int:
         f"scorer ({what})",
         flush=True,
     )
+    if config.token is not None or config.tls_cert is not None:
+        tls = "TLS on" if config.tls_cert is not None else "no TLS"
+        auth = "a bearer token" if config.token is not None else "no token"
+        print(f"tadpole serve: {tls}; scoring needs {auth} (health stays open)", flush=True)
     http = None
     if config.http_port is not None:
         from tadpole.server.http import HttpServer, create_app
 
         http = HttpServer(
-            create_app(lambda: server.core, metrics=metrics), config.host, config.http_port
+            create_app(lambda: server.core, metrics=metrics, token=config.token),
+            config.host,
+            config.http_port,
+            tls_cert=config.tls_cert,
+            tls_key=config.tls_key,
         )
         http_port = http.start()
         print(
-            f"tadpole serve: HTTP on http://{config.host}:{http_port} (docs at /docs)", flush=True
+            f"tadpole serve: HTTP on {http.scheme}://{config.host}:{http_port} (docs at /docs)",
+            flush=True,
         )
     if config.port_file:  # written atomically: readers never see a partial file
         tmp = Path(f"{config.port_file}.tmp")
@@ -95,11 +116,22 @@ def _score(args: argparse.Namespace) -> int:
     images = [_load_image(p) for p in args.images]
     seeds = [args.seed + i for i in range(len(images))]
     if args.server:
+        import os
+
         import grpc
 
         from tadpole.client import RewardClient
+        from tadpole.server.auth import TOKEN_ENV
 
-        with RewardClient(args.server, timeout_s=args.timeout) as client:
+        token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
+        try:
+            client = RewardClient(
+                args.server, timeout_s=args.timeout, token=token, tls=args.tls_ca or False
+            )
+        except ValueError as e:
+            print(f"tadpole score: {e}", file=sys.stderr)
+            return 2
+        with client:
             try:
                 client.wait_ready(args.timeout)
                 results = [
@@ -201,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="noise draws averaged per frame (0: server default)",
     )
     p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
+    p.add_argument("--token", help="bearer token for --server (default: $TADPOLE_TOKEN)")
+    p.add_argument("--tls-ca", help="connect to --server over TLS, verified against this CA file")
     p.set_defaults(fn=_score)
 
     p = sub.add_parser(

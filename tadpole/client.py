@@ -1,4 +1,4 @@
-"""Client library for the reward service: `RewardClient` (sync) over gRPC.
+"""Client library for the reward service: `RewardClient` (sync) and `AsyncRewardClient` (asyncio).
 
 Installs light: numpy, grpcio and protobuf only (no torch, diffusers or MuJoCo).
 
@@ -9,22 +9,50 @@ Installs light: numpy, grpcio and protobuf only (no torch, diffusers or MuJoCo).
 
 Every call has a deadline. UNAVAILABLE is retried by gRPC's own retry policy (capped
 exponential backoff with jitter); several addresses are balanced round-robin. Batches larger
-than the server's per-request limits are split and the results joined in order.
+than the server's per-request limits are split, the parts sent concurrently and the results
+joined in order. `token=` sends `authorization: Bearer <token>` with every call; `tls=True`
+verifies the server against the system roots, `tls="ca.pem"` against that CA file.
+
+`TadpoleReward` and `TadpoleVectorReward`, the Gymnasium wrappers, are importable from here too
+(they load gymnasium only when first used; see `tadpole.gym`).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import os
+import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import grpc
 import numpy as np
+from grpc import aio
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.wire import as_frame_batch
 
+__all__ = [
+    "AsyncRewardClient",
+    "RewardClient",
+    "RewardResult",
+    "build_request",
+    "channel_credentials",
+    "channel_options",
+    "channel_target",
+    "join_results",
+]
+
 SERVICE = "tadpole.v1.RewardService"
+
+Tls = bool | str | os.PathLike[str]
+"""False: plaintext; True: TLS against the system roots; a path: TLS against that CA file."""
+
+Seeds = Sequence[int] | np.ndarray | None
 
 _SERVICE_CONFIG = {
     "loadBalancingConfig": [{"round_robin": {}}],
@@ -43,16 +71,20 @@ _SERVICE_CONFIG = {
     ],
 }
 
+REQUEST_HEADROOM_BYTES = 4096
+"""Room left in each message for the non-frame fields (prompt, shape, seeds)."""
+
 
 @dataclass(frozen=True)
 class RewardResult:
-    """Per-frame results, each (N,)."""
+    """Per-frame results, each (N,); `rec_negative` only for the contrastive variant, else (0,)."""
 
     rewards: np.ndarray
     align: np.ndarray
     rec: np.ndarray
     seeds: np.ndarray
     timesteps: np.ndarray
+    rec_negative: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
 
 
 def channel_target(addresses: str | Sequence[str]) -> str:
@@ -76,23 +108,55 @@ def channel_target(addresses: str | Sequence[str]) -> str:
 
 
 def channel_options(max_message_bytes: int) -> list[tuple[str, object]]:
-    """Channel options shared by the sync and async clients."""
+    """Channel options shared by the sync and async clients.
+
+    Reconnects back off from 0.25 s to at most 5 s (gRPC's default cap is 120 s), so a client
+    finds a restarted server within seconds, not minutes.
+    """
     return [
         ("grpc.service_config", json.dumps(_SERVICE_CONFIG)),
         ("grpc.enable_retries", 1),
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.max_receive_message_length", max_message_bytes),
+        ("grpc.initial_reconnect_backoff_ms", 250),
+        ("grpc.max_reconnect_backoff_ms", 5000),
     ]
+
+
+def channel_credentials(tls: Tls) -> grpc.ChannelCredentials | None:
+    """TLS credentials for `tls` (see `Tls`), or None for a plaintext channel."""
+    if isinstance(tls, bool):
+        return grpc.ssl_channel_credentials() if tls else None
+    path = Path(tls)
+    try:
+        roots = path.read_bytes()
+    except OSError as e:
+        raise ValueError(f"cannot read the TLS CA file {path}: {e.strerror or e}") from None
+    if b"-----BEGIN CERTIFICATE-----" not in roots:
+        raise ValueError(f"the TLS CA file {path} holds no PEM certificate")
+    return grpc.ssl_channel_credentials(root_certificates=roots)
+
+
+def auth_metadata(token: str | None) -> tuple[tuple[str, str], ...]:
+    """The call metadata that carries `token` (none without one)."""
+    if token is None:
+        return ()
+    if not token or not token.isascii() or not token.isprintable() or token != token.strip():
+        raise ValueError("token must be non-empty printable ASCII without surrounding spaces")
+    return (("authorization", f"Bearer {token}"),)
 
 
 def build_request(
     frames: np.ndarray,
     prompt: str,
-    seeds: Sequence[int] | np.ndarray | None,
+    seeds: Seeds,
     noise_range: tuple[int, int] | None,
     w_align: float | None,
     w_rec: float | None,
     noise_samples: int,
+    *,
+    variant: str = "",
+    negative_prompt: str = "",
 ) -> reward_pb2.ScoreRequest:
     """A ScoreRequest for a (N, H, W, 3) uint8 batch."""
     request = reward_pb2.ScoreRequest(
@@ -101,6 +165,8 @@ def build_request(
         shape=list(frames.shape),
         seeds=[] if seeds is None else [int(s) for s in seeds],
         noise_samples=noise_samples,
+        variant=variant,
+        negative_prompt=negative_prompt,
     )
     if noise_range is not None:
         request.noise_range.low, request.noise_range.high = noise_range
@@ -114,7 +180,7 @@ def build_request(
 def join_results(responses: Sequence[reward_pb2.ScoreResponse]) -> RewardResult:
     """Concatenate chunk responses in order."""
 
-    def cat(name: str, dtype) -> np.ndarray:
+    def cat(name: str, dtype: Any) -> np.ndarray:
         return np.concatenate([np.asarray(getattr(r, name), dtype=dtype) for r in responses])
 
     return RewardResult(
@@ -123,67 +189,148 @@ def join_results(responses: Sequence[reward_pb2.ScoreResponse]) -> RewardResult:
         rec=cat("rec", np.float32),
         seeds=cat("seeds", np.uint64),
         timesteps=cat("timesteps", np.int32),
+        rec_negative=cat("rec_negative", np.float32),
     )
 
 
-class RewardClient:
+def chunk_frames(frame_bytes: int, max_message_bytes: int, limits: reward_pb2.Limits) -> int:
+    """Frames per request that respect the server's limits and both sides' message sizes."""
+    largest = min(max_message_bytes, limits.max_message_bytes or max_message_bytes)
+    by_size = max(1, (largest - REQUEST_HEADROOM_BYTES) // frame_bytes)
+    return int(min(limits.max_request_frames or by_size, by_size))
+
+
+class _ClientBase:
+    """What the sync and async clients share: target, credentials, metadata, request plans."""
+
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        token: str | None,
+        tls: Tls,
+        timeout_s: float,
+        max_message_bytes: int,
+    ):
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        self.timeout_s = timeout_s
+        self.max_message_bytes = max_message_bytes
+        self.target = channel_target(addresses)
+        self._options = channel_options(max_message_bytes)
+        self._credentials = channel_credentials(tls)
+        self._metadata = auth_metadata(token)
+        self._limits: reward_pb2.Limits | None = None
+
+    def _timeout(self, timeout_s: float | None) -> float:
+        return self.timeout_s if timeout_s is None else timeout_s
+
+    @staticmethod
+    def _batch(frames: np.ndarray, seeds: Seeds) -> np.ndarray:
+        batch = as_frame_batch(frames)
+        if seeds is not None and len(seeds) != batch.shape[0]:
+            raise ValueError(f"{len(seeds)} seeds for {batch.shape[0]} frames")
+        return batch
+
+    @staticmethod
+    def _requests(
+        batch: np.ndarray, chunk: int, prompt: str, seeds: Seeds, **options: Any
+    ) -> list[reward_pb2.ScoreRequest]:
+        """The batch as requests of at most `chunk` frames each, in order."""
+        return [
+            build_request(
+                batch[start : start + chunk],
+                prompt,
+                None if seeds is None else seeds[start : start + chunk],
+                **options,
+            )
+            for start in range(0, batch.shape[0], chunk)
+        ]
+
+
+class RewardClient(_ClientBase):
     """Synchronous client for `tadpole.v1.RewardService`."""
 
     def __init__(
         self,
         addresses: str | Sequence[str],
         *,
+        token: str | None = None,
+        tls: Tls = False,
         timeout_s: float = 30.0,
         max_message_bytes: int = 64 * 1024 * 1024,
     ):
-        self.timeout_s = timeout_s
-        self.max_message_bytes = max_message_bytes
-        self.channel = grpc.insecure_channel(
-            channel_target(addresses), options=channel_options(max_message_bytes)
+        super().__init__(
+            addresses,
+            token=token,
+            tls=tls,
+            timeout_s=timeout_s,
+            max_message_bytes=max_message_bytes,
         )
+        if self._credentials is None:
+            self.channel = grpc.insecure_channel(self.target, options=self._options)
+        else:
+            self.channel = grpc.secure_channel(self.target, self._credentials, self._options)
         self.stub = reward_pb2_grpc.RewardServiceStub(self.channel)
-        self._limits: reward_pb2.Limits | None = None
 
     def info(self, timeout_s: float | None = None) -> reward_pb2.Info:
         """The server's models, defaults, limits and version."""
-        return self.stub.GetInfo(reward_pb2.GetInfoRequest(), timeout=timeout_s or self.timeout_s)
+        return self.stub.GetInfo(
+            reward_pb2.GetInfoRequest(), timeout=self._timeout(timeout_s), metadata=self._metadata
+        )
 
     def _chunk_frames(self, frame_bytes: int) -> int:
-        """Frames per request that respect the server's limits and the message size."""
         if self._limits is None:
             self._limits = self.info().limits
-        by_size = max(
-            1, (min(self.max_message_bytes, self._limits.max_message_bytes) - 4096) // frame_bytes
-        )
-        return int(min(self._limits.max_request_frames or by_size, by_size))
+        return chunk_frames(frame_bytes, self.max_message_bytes, self._limits)
 
     def score(
         self,
         frames: np.ndarray,
         prompt: str,
-        seeds: Sequence[int] | np.ndarray | None = None,
+        seeds: Seeds = None,
         *,
         noise_range: tuple[int, int] | None = None,
         w_align: float | None = None,
         w_rec: float | None = None,
         noise_samples: int = 0,
+        variant: str = "",
+        negative_prompt: str = "",
         timeout_s: float | None = None,
     ) -> RewardResult:
-        """Score one frame (H, W, 3) or a batch (N, H, W, 3) of uint8 RGB against `prompt`."""
-        batch = as_frame_batch(frames)
+        """Score one frame (H, W, 3) or a batch (N, H, W, 3) of uint8 RGB against `prompt`.
+
+        Unset options take the server's defaults; `variant` ("paper", "rec", "contrastive"
+        with `negative_prompt`) picks how align and rec become the reward (see reward.proto).
+        """
+        batch = self._batch(frames, seeds)
         n = batch.shape[0]
-        if seeds is not None and len(seeds) != n:
-            raise ValueError(f"{len(seeds)} seeds for {n} frames")
         chunk = n if n == 1 else self._chunk_frames(batch[0].nbytes)
-        responses = []
-        for start in range(0, n, chunk):
-            part = batch[start : start + chunk]
-            part_seeds = None if seeds is None else seeds[start : start + chunk]
-            request = build_request(
-                part, prompt, part_seeds, noise_range, w_align, w_rec, noise_samples
+        requests = self._requests(
+            batch,
+            chunk,
+            prompt,
+            seeds,
+            noise_range=noise_range,
+            w_align=w_align,
+            w_rec=w_rec,
+            noise_samples=noise_samples,
+            variant=variant,
+            negative_prompt=negative_prompt,
+        )
+        timeout = self._timeout(timeout_s)
+        if len(requests) == 1:
+            return join_results(
+                [self.stub.Score(requests[0], timeout=timeout, metadata=self._metadata)]
             )
-            responses.append(self.stub.Score(request, timeout=timeout_s or self.timeout_s))
-        return join_results(responses)
+        calls = [
+            self.stub.Score.future(r, timeout=timeout, metadata=self._metadata) for r in requests
+        ]
+        try:
+            return join_results([call.result() for call in calls])
+        finally:
+            for call in calls:
+                call.cancel()  # a no-op for finished calls; drops the rest after an error
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         """Block until the server's health check says SERVING."""
@@ -197,5 +344,124 @@ class RewardClient:
     def __enter__(self) -> RewardClient:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class AsyncRewardClient(_ClientBase):
+    """The asyncio twin of `RewardClient` (grpc.aio): the same arguments, `await`ed calls.
+
+    Create it inside the running event loop (grpc.aio binds its channel to that loop).
+    """
+
+    def __init__(
+        self,
+        addresses: str | Sequence[str],
+        *,
+        token: str | None = None,
+        tls: Tls = False,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 64 * 1024 * 1024,
+    ):
+        super().__init__(
+            addresses,
+            token=token,
+            tls=tls,
+            timeout_s=timeout_s,
+            max_message_bytes=max_message_bytes,
+        )
+        if self._credentials is None:
+            self.channel = aio.insecure_channel(self.target, options=self._options)
+        else:
+            self.channel = aio.secure_channel(self.target, self._credentials, self._options)
+        self.stub = reward_pb2_grpc.RewardServiceStub(self.channel)
+
+    async def info(self, timeout_s: float | None = None) -> reward_pb2.Info:
+        """The server's models, defaults, limits and version."""
+        return await self.stub.GetInfo(
+            reward_pb2.GetInfoRequest(), timeout=self._timeout(timeout_s), metadata=self._metadata
+        )
+
+    async def _chunk_frames(self, frame_bytes: int) -> int:
+        if self._limits is None:
+            self._limits = (await self.info()).limits
+        return chunk_frames(frame_bytes, self.max_message_bytes, self._limits)
+
+    async def score(
+        self,
+        frames: np.ndarray,
+        prompt: str,
+        seeds: Seeds = None,
+        *,
+        noise_range: tuple[int, int] | None = None,
+        w_align: float | None = None,
+        w_rec: float | None = None,
+        noise_samples: int = 0,
+        variant: str = "",
+        negative_prompt: str = "",
+        timeout_s: float | None = None,
+    ) -> RewardResult:
+        """Score one frame (H, W, 3) or a batch (N, H, W, 3) of uint8 RGB against `prompt`.
+
+        Unset options take the server's defaults; `variant` ("paper", "rec", "contrastive"
+        with `negative_prompt`) picks how align and rec become the reward (see reward.proto).
+        """
+        batch = self._batch(frames, seeds)
+        n = batch.shape[0]
+        chunk = n if n == 1 else await self._chunk_frames(batch[0].nbytes)
+        requests = self._requests(
+            batch,
+            chunk,
+            prompt,
+            seeds,
+            noise_range=noise_range,
+            w_align=w_align,
+            w_rec=w_rec,
+            noise_samples=noise_samples,
+            variant=variant,
+            negative_prompt=negative_prompt,
+        )
+        timeout = self._timeout(timeout_s)
+        tasks = [
+            asyncio.ensure_future(self.stub.Score(r, timeout=timeout, metadata=self._metadata))
+            for r in requests
+        ]
+        try:
+            return join_results(await asyncio.gather(*tasks))
+        finally:
+            for task in tasks:
+                task.cancel()  # a no-op for finished calls; drops the rest after an error
+
+    async def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """Wait until the server's health check says SERVING; TimeoutError after `timeout_s`."""
+        stub = health_pb2_grpc.HealthStub(self.channel)
+        until = time.monotonic() + timeout_s
+        last = "no answer"
+        while time.monotonic() < until:
+            try:
+                status = await stub.Check(health_pb2.HealthCheckRequest(service=SERVICE), timeout=1)
+                if status.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+                last = health_pb2.HealthCheckResponse.ServingStatus.Name(status.status)
+            except grpc.RpcError as e:
+                last = f"{e.code().name}: {e.details()}"
+            await asyncio.sleep(0.05)
+        raise TimeoutError(f"{SERVICE} not SERVING after {timeout_s} s ({last})")
+
+    async def close(self) -> None:
+        await self.channel.close()
+
+    async def __aenter__(self) -> AsyncRewardClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+
+def __getattr__(name: str) -> Any:
+    """The Gymnasium wrappers, imported on first use (gymnasium is an optional dependency)."""
+    if name in ("TadpoleReward", "TadpoleVectorReward"):
+        import importlib
+
+        return getattr(importlib.import_module("tadpole.gym"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
