@@ -3,8 +3,10 @@
 It has no model. Its fake noise predictions are cheap deterministic functions of the frame's
 content (pooled to a 4 x 8 x 8 "latent"), a pattern hashed from the prompt, and the frame's
 seeded draws, and they go through the same reward math as the real scorer. Frames whose
-pooled content looks like the prompt's pattern score higher. `latency_s` sleeps once per batch
-to stand in for a GPU forward pass, so batching gains can be measured on a CPU.
+pooled content looks like the prompt's pattern score higher. A contrastive job gets a third
+fake prediction from its negative prompt's pattern, as the diffusion scorer gets a third UNet
+branch. `latency_s` sleeps once per batch to stand in for a GPU forward pass, so batching gains
+can be measured on a CPU.
 """
 
 from __future__ import annotations
@@ -18,7 +20,15 @@ import torch
 import torch.nn.functional as F
 
 from tadpole.server.reward import align_rec
-from tadpole.server.scorer import FrameTerms, ScoreJob, ScorerInfo, draw_batch_noise, split_terms
+from tadpole.server.scorer import (
+    FrameTerms,
+    ScoreJob,
+    ScorerInfo,
+    contrastive_draws,
+    draw_batch_noise,
+    scatter_draws,
+    split_terms,
+)
 
 MOCK_LATENT = (4, 8, 8)
 """Shape of the mock's per-frame "latent"."""
@@ -69,15 +79,31 @@ class MockScorer:
         z = torch.cat(
             [frame_latents(j.frames).repeat_interleave(j.noise_samples, dim=0) for j in jobs]
         )  # (M, 4, 8, 8)
-        p = torch.cat(
-            [prompt_pattern(j.prompt).expand(j.n * j.noise_samples, -1, -1, -1) for j in jobs]
-        )  # (M, 4, 8, 8)
+        p = self._patterns(jobs, [j.prompt for j in jobs])  # (M, 4, 8, 8)
         s = 0.1 * (1.0 - self.alphas_cumprod[t]).sqrt().reshape(-1, 1, 1, 1)  # (M, 1, 1, 1)
         jitter = 0.1 * eps.roll(1, dims=-1)  # seed-dependent, content-independent
         eps_uncond = eps + s * (z + jitter)
         eps_cond = eps + s * (0.5 * (z - p) + jitter)
         align, rec = align_rec(eps, eps_uncond, eps_cond)
-        terms = split_terms(jobs, align, rec, t)
+        rec_negative = None
+        idx = contrastive_draws(jobs)
+        if len(idx):
+            negatives = [j for j in jobs if j.contrastive]
+            p_neg = self._patterns(negatives, [j.negative_prompt or "" for j in negatives])
+            eps_neg = eps[idx] + s[idx] * (0.5 * (z[idx] - p_neg) + jitter[idx])
+            _, rec_neg = align_rec(eps[idx], eps_uncond[idx], eps_neg)  # (M_neg,)
+            rec_negative = scatter_draws(rec_neg, idx, len(t))
+        terms = split_terms(jobs, align, rec, t, rec_negative)
         if self.latency_s > 0:
             time.sleep(max(0.0, self.latency_s - (time.perf_counter() - started)))
         return terms
+
+    @staticmethod
+    def _patterns(jobs: Sequence[ScoreJob], prompts: Sequence[str]) -> torch.Tensor:
+        """Each job's prompt pattern repeated over its draws: (sum of n * K, 4, 8, 8)."""
+        return torch.cat(
+            [
+                prompt_pattern(p).expand(j.n * j.noise_samples, -1, -1, -1)
+                for j, p in zip(jobs, prompts, strict=True)
+            ]
+        )

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tadpole.server.reward import W_ALIGN, W_REC
+from tadpole.server.reward import DEFAULT_VARIANT, VARIANTS, W_ALIGN, W_REC, RewardVariant
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
 from tadpole.wire import WireError, decode_frames
 
@@ -48,6 +48,7 @@ class Defaults:
     w_align: float = W_ALIGN
     w_rec: float = W_REC
     noise_samples: int = 1
+    variant: RewardVariant = DEFAULT_VARIANT
 
 
 def _check_weight(name: str, value: float | None, default: float) -> float:
@@ -56,6 +57,34 @@ def _check_weight(name: str, value: float | None, default: float) -> float:
     if not math.isfinite(value) or not 0.0 <= value <= MAX_WEIGHT:
         raise InvalidRequest(f"{name} must be finite and in [0, {MAX_WEIGHT:g}], got {value}")
     return float(value)
+
+
+def _check_prompt(name: str, prompt: str, limits: Limits) -> str:
+    if not prompt or not prompt.strip():
+        raise InvalidRequest(f"{name} is empty")
+    if len(prompt) > limits.max_prompt_chars:
+        raise InvalidRequest(
+            f"{name} has {len(prompt)} characters; the limit is {limits.max_prompt_chars}"
+        )
+    return prompt
+
+
+def _check_variant(
+    variant: str | None, negative_prompt: str | None, limits: Limits, defaults: Defaults
+) -> tuple[RewardVariant, str | None]:
+    """The request's variant (unset or empty: the server default) and its negative prompt."""
+    chosen = variant or defaults.variant
+    if chosen not in VARIANTS:
+        raise InvalidRequest(f"variant must be one of {', '.join(VARIANTS)}; got {chosen!r}")
+    if chosen == "contrastive":
+        if not negative_prompt:
+            raise InvalidRequest("the contrastive variant needs a negative_prompt")
+        return chosen, _check_prompt("negative_prompt", negative_prompt, limits)
+    if negative_prompt:
+        raise InvalidRequest(
+            f"negative_prompt is only used by the contrastive variant, not {chosen!r}"
+        )
+    return chosen, None
 
 
 def parse_score_request(
@@ -71,14 +100,15 @@ def parse_score_request(
     limits: Limits,
     defaults: Defaults,
     num_train_timesteps: int,
+    variant: str | None = None,
+    negative_prompt: str | None = None,
 ) -> ScoreJob:
-    """Plain request values -> a validated ScoreJob, or InvalidRequest with the reason."""
-    if not prompt or not prompt.strip():
-        raise InvalidRequest("prompt is empty")
-    if len(prompt) > limits.max_prompt_chars:
-        raise InvalidRequest(
-            f"prompt has {len(prompt)} characters; the limit is {limits.max_prompt_chars}"
-        )
+    """Plain request values -> a validated ScoreJob, or InvalidRequest with the reason.
+
+    `variant` None or "" means the server default; `negative_prompt` None or "" means none.
+    """
+    _check_prompt("prompt", prompt, limits)
+    chosen, negative = _check_variant(variant, negative_prompt, limits, defaults)
     try:
         batch = decode_frames(
             frames, shape, max_frames=limits.max_request_frames, max_side=limits.max_frame_side
@@ -114,4 +144,6 @@ def parse_score_request(
         w_align=_check_weight("w_align", w_align, defaults.w_align),
         w_rec=_check_weight("w_rec", w_rec, defaults.w_rec),
         noise_samples=int(noise_samples),
+        variant=chosen,
+        negative_prompt=negative,
     )

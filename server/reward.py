@@ -8,6 +8,19 @@ aggregator and the tests all call these and nothing re-derives them.
     reward = symlog(w_align * align) + symlog(w_rec * rec),  symlog(x) = sign(x) log(1 + |x|)
 
 Means are per sample, over every non-batch dimension (C, H, W of the latent).
+
+Reward variants (`variant_reward`); the paper's formula is the default:
+
+    paper        symlog(w_align * align) + symlog(w_rec * rec)
+    rec          symlog(w_rec * rec)
+    contrastive  symlog(w_rec * (rec - rec_negative))
+
+`rec_negative` is `rec` with the negative prompt in place of the prompt (same x_t, same noise),
+so `rec - rec_negative = mean((eps_neg - eps)^2) - mean((eps_cond - eps)^2)`: positive when the
+prompt explains the noisy frame better than the negative prompt does. All three grow with
+alignment. The paper's align term does not: it measures how much the text moves the
+prediction, which is also large when the frame contradicts the prompt (a model trained on
+cartpole frames scores "a pole pointing up" higher on hanging poles through it).
 """
 
 from __future__ import annotations
@@ -22,6 +35,10 @@ W_REC = 200.0
 """Default weight of the reconstruction term (paper: w2)."""
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
+RewardVariant = Literal["paper", "rec", "contrastive"]
+VARIANTS: tuple[RewardVariant, ...] = ("paper", "rec", "contrastive")
+"""Every reward variant; the first is the default."""
+DEFAULT_VARIANT: RewardVariant = "paper"
 
 
 def _acc_dtype(*xs: torch.Tensor) -> torch.dtype:
@@ -65,6 +82,30 @@ def combine(
 ) -> torch.Tensor:
     """reward = symlog(w_align * align) + symlog(w_rec * rec), elementwise."""
     return symlog(w_align * align) + symlog(w_rec * rec)
+
+
+def variant_reward(
+    variant: RewardVariant,
+    align: torch.Tensor,
+    rec: torch.Tensor,
+    rec_negative: torch.Tensor | None = None,
+    *,
+    w_align: float = W_ALIGN,
+    w_rec: float = W_REC,
+) -> torch.Tensor:
+    """The reward of one variant from per-sample terms (see the module docstring), elementwise.
+
+    `rec_negative` is needed by "contrastive" only; `w_align` is used by "paper" only.
+    """
+    if variant == "paper":
+        return combine(align, rec, w_align, w_rec)
+    if variant == "rec":
+        return symlog(w_rec * rec)
+    if variant == "contrastive":
+        if rec_negative is None:
+            raise ValueError("the contrastive variant needs rec_negative (a negative prompt)")
+        return symlog(w_rec * (rec - rec_negative))
+    raise ValueError(f"unknown reward variant {variant!r}; expected one of {', '.join(VARIANTS)}")
 
 
 def _broadcast_like(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,15 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from tadpole.server.reward import W_ALIGN, W_REC, PredictionType, combine
+from tadpole.server.reward import (
+    DEFAULT_VARIANT,
+    VARIANTS,
+    W_ALIGN,
+    W_REC,
+    PredictionType,
+    RewardVariant,
+    variant_reward,
+)
 
 NOISE_RANGE_IMAGE = (400, 500)
 """Default noise-level range [low, high) for image goal tasks (paper; Meta-World too)."""
@@ -40,11 +48,32 @@ class ScoreJob:
     w_rec: float = W_REC
     noise_samples: int = 1
     """Noise draws per frame; the frame's terms are their mean."""
+    variant: RewardVariant = DEFAULT_VARIANT
+    """How align and rec become the reward (`tadpole.server.reward.variant_reward`)."""
+    negative_prompt: str | None = None
+    """The contrastive variant's other prompt; only that variant takes one."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(
+                f"unknown reward variant {self.variant!r}; expected one of {', '.join(VARIANTS)}"
+            )
+        if self.contrastive != bool(self.negative_prompt):
+            raise ValueError(
+                "the contrastive variant needs a negative_prompt"
+                if self.contrastive
+                else f"negative_prompt is only used by the contrastive variant, not {self.variant!r}"
+            )
 
     @property
     def n(self) -> int:
         """Number of frames."""
         return int(self.frames.shape[0])
+
+    @property
+    def contrastive(self) -> bool:
+        """Whether the scorer must also predict the noise under the negative prompt."""
+        return self.variant == "contrastive"
 
 
 @dataclass(frozen=True)
@@ -56,6 +85,8 @@ class FrameTerms:
     rec: np.ndarray
     timesteps: np.ndarray
     """Noise level of each frame's first draw."""
+    rec_negative: np.ndarray | None = None
+    """rec under the negative prompt, for the contrastive variant; None otherwise."""
 
 
 @dataclass(frozen=True)
@@ -136,13 +167,36 @@ def draw_batch_noise(
     return torch.cat(ts), torch.cat(eps), (torch.stack(vae) if vae_sample else None)
 
 
+def contrastive_draws(jobs: Sequence[ScoreJob]) -> torch.Tensor:
+    """Indices (M_neg,) into the flat frame-major draws of the draws whose job is contrastive."""
+    index, start = [], 0
+    for job in jobs:
+        stop = start + job.n * job.noise_samples
+        if job.contrastive:
+            index.append(torch.arange(start, stop))
+        start = stop
+    return torch.cat(index) if index else torch.zeros(0, dtype=torch.int64)
+
+
+def scatter_draws(values: torch.Tensor, index: torch.Tensor, m: int) -> torch.Tensor:
+    """(M_neg,) values at `index` -> (M,), zero at the other draws (which no variant reads)."""
+    out = torch.zeros(m, dtype=values.dtype, device=values.device)
+    out[index.to(values.device)] = values
+    return out
+
+
 def split_terms(
     jobs: Sequence[ScoreJob],
     align: torch.Tensor,
     rec: torch.Tensor,
     timesteps: torch.Tensor,
+    rec_negative: torch.Tensor | None = None,
 ) -> list[FrameTerms]:
-    """Average each frame's K draws and cut the flat (M,) draws back into per-job results."""
+    """Average each frame's K draws and cut the flat (M,) draws back into per-job results.
+
+    `rec_negative` (M,) is read at the contrastive jobs' draws only; it may be None when no
+    job is contrastive. Each job's reward is its own variant of the averaged terms.
+    """
     out, start = [], 0
     for job in jobs:
         k = job.noise_samples
@@ -150,13 +204,19 @@ def split_terms(
         a = align[start:stop].reshape(job.n, k).mean(dim=1)  # (N,)
         r = rec[start:stop].reshape(job.n, k).mean(dim=1)  # (N,)
         t = timesteps[start:stop].reshape(job.n, k)[:, 0]  # (N,)
-        reward = combine(a, r, job.w_align, job.w_rec)
+        r_neg = None
+        if job.contrastive:
+            if rec_negative is None:
+                raise ValueError("a contrastive job needs the scorer's rec_negative")
+            r_neg = rec_negative[start:stop].reshape(job.n, k).mean(dim=1)  # (N,)
+        reward = variant_reward(job.variant, a, r, r_neg, w_align=job.w_align, w_rec=job.w_rec)
         out.append(
             FrameTerms(
                 reward=reward.float().cpu().numpy(),
                 align=a.float().cpu().numpy(),
                 rec=r.float().cpu().numpy(),
                 timesteps=t.cpu().numpy().astype(np.int32),
+                rec_negative=None if r_neg is None else r_neg.float().cpu().numpy(),
             )
         )
         start = stop
