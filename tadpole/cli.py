@@ -205,11 +205,35 @@ def _bench(args: argparse.Namespace) -> int:
     return run(args.name, args.rest)
 
 
+DELEGATED = {
+    "run": ("tadpole.runner", "run it all locally: reward server(s), learner and actors"),
+    "actor": ("tadpole.actor.process", "step environments, score their frames, ship episodes"),
+    "learn": ("tadpole.learner.process", "the TD-MPC learner serving LearnerService"),
+    "train-toy-model": ("tadpole.toy.train", "train the toy cartpole text-to-image model"),
+    "eval-reward": ("tadpole.toy.evaluate", "semantic report of a reward model on held-out frames"),
+}
+"""Subcommands whose module parses its own flags (`tadpole learn --help` shows them)."""
+
+
+def _command_index(argv: list[str]) -> int | None:
+    """Where the subcommand is: the first token that is not a global option or its value."""
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token == "--log-level":
+            i += 2
+        elif token.startswith("-"):
+            i += 1
+        else:
+            return i
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     from tadpole.server.service import ServeConfig
 
     parser = argparse.ArgumentParser(
-        prog="tadpole", description="TADPoLe: dense RL rewards from text-to-image diffusion."
+        prog="tadpole", description="TADPoLe: dense RL rewards from frozen text-to-image and text-to-video diffusion models."
     )
     parser.add_argument("--log-level", default="WARNING", help="Python logging level")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -248,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.set_defaults(fn=_make_tiny_model)
 
+    for name, (_, summary) in DELEGATED.items():
+        sub.add_parser(name, help=summary, add_help=False)
+
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
     p.add_argument("name", help="batching | overhead | noise-samples | gpu-unet | all")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="benchmark options (see --help)")
@@ -256,10 +283,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    at = _command_index(argv)
+    delegated = at is not None and argv[at] in DELEGATED
+    args = build_parser().parse_args(argv[: at + 1] if delegated and at is not None else argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
+    if delegated and at is not None:
+        import importlib
+
+        module = importlib.import_module(DELEGATED[argv[at]][0])
+        return int(module.main(argv[at + 1 :]) or 0)
     return int(args.fn(args) or 0)
 
 

@@ -81,6 +81,12 @@ class RunConfig:
     set: list[str] = field(
         default_factory=list, metadata={"help": "TD-MPC overrides KEY=VALUE (see tadpole learn)"}
     )
+    episode_steps: int | None = field(
+        default=None, metadata={"help": "cut episodes to this many agent steps (unset: the task's)"}
+    )
+    action_repeat: int | None = field(
+        default=None, metadata={"help": "simulator steps per agent step (unset: the task's)"}
+    )
     render_size: int | None = field(
         default=None, metadata={"help": "frame side (unset: 64 on CPU, the task's size on GPU)"}
     )
@@ -343,6 +349,10 @@ class Run:
                    str(max(8, c.envs_per_actor)), "--log-every-s", "0")  # fmt: skip
         if p.render_size:
             argv += ["--render-size", str(p.render_size)]
+        if c.episode_steps:
+            argv += ["--max-steps", str(c.episode_steps)]
+        if c.action_repeat:
+            argv += ["--action-repeat", str(c.action_repeat)]
         if c.prompt:
             argv += ["--prompt", c.prompt]
         return argv
@@ -428,7 +438,7 @@ class Run:
         argv = self.actor_argv(len(self.actors), self.reward_address, self.learner_address)
         argv[argv.index("--actor-id") + 1] = f"eval.r{p.incarnation}"
         argv += ["--eval-only", "--episodes", "1"]
-        child = Child(f"eval-r{p.incarnation}", argv, self.run_dir)
+        child = Child(f"eval.r{p.incarnation}", argv, self.run_dir)
         child.start()
         assert child.proc is not None
         code = child.proc.wait()
