@@ -233,7 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     from tadpole.server.service import ServeConfig
 
     parser = argparse.ArgumentParser(
-        prog="tadpole", description="TADPoLe: dense RL rewards from frozen text-to-image and text-to-video diffusion models."
+        prog="tadpole",
+        description="TADPoLe: dense RL rewards from frozen text-to-image and text-to-video "
+        "diffusion models.",
     )
     parser.add_argument("--log-level", default="WARNING", help="Python logging level")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -285,17 +287,23 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     at = _command_index(argv)
-    delegated = at is not None and argv[at] in DELEGATED
-    args = build_parser().parse_args(argv[: at + 1] if delegated and at is not None else argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
-    )
-    if delegated and at is not None:
+    if at is not None and argv[at] in DELEGATED:  # no server imports: actors install light
+        front = argparse.ArgumentParser(prog="tadpole")
+        front.add_argument("--log-level", default="WARNING")
+        _logging(front.parse_args(argv[:at]).log_level)
         import importlib
 
         module = importlib.import_module(DELEGATED[argv[at]][0])
         return int(module.main(argv[at + 1 :]) or 0)
+    args = build_parser().parse_args(argv)
+    _logging(args.log_level)
     return int(args.fn(args) or 0)
+
+
+def _logging(level: str) -> None:
+    logging.basicConfig(
+        level=level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
 
 
 if __name__ == "__main__":
