@@ -12,6 +12,9 @@ BENCHMARKS = {
     "overhead": "tadpole.benchmarks.overhead",
     "noise-samples": "tadpole.benchmarks.noise_samples",
     "gpu-unet": "tadpole.benchmarks.gpu_unet",
+    "video": "tadpole.benchmarks.video",
+    "actor": "tadpole.benchmarks.actor",
+    "learner": "tadpole.benchmarks.learner",
 }
 
 

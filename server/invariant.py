@@ -33,7 +33,8 @@ class BatchInvariantGroupNorm(torch.nn.GroupNorm):
 class BatchInvariantLinear(torch.nn.Linear):
     """Linear whose 2-D inputs are reduced row by row in a fixed order (no M-dependent GEMM)."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, input: torch.Tensor) -> torch.Tensor:  # nn.Linear's name: callers pass input=
+        x = input
         if x.dim() != 2:
             return F.linear(x, self.weight, self.bias)
         rows = [

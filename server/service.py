@@ -27,6 +27,13 @@ from tadpole.server.auth import TokenInterceptor, server_credentials
 from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import Defaults, InvalidRequest, Limits, parse_score_request
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, FrameTerms, ScoreJob, Scorer
+from tadpole.server.video_service import (
+    VIDEO_SERVICE_NAME,
+    VideoCore,
+    VideoServeConfig,
+    add_video_service,
+    build_video_scorer,
+)
 
 log = logging.getLogger("tadpole.server")
 
@@ -46,8 +53,8 @@ NO_DEADLINE_S = 1e8
 
 
 @dataclass(frozen=True)
-class ServeConfig:
-    """`tadpole serve`: the reward server."""
+class ServeConfig(VideoServeConfig):
+    """`tadpole serve`: the reward server (images; video windows with --video-scorer)."""
 
     scorer: Literal["mock", "diffusion"] = field(
         default="mock", metadata={"help": "mock (no model, for tests) or diffusion"}
@@ -339,12 +346,15 @@ class RewardServer:
         reward_pb2_grpc.add_RewardServiceServicer_to_server(
             RewardServicer(lambda: self.core, metrics), self.grpc
         )
+        self.video_core: VideoCore | None = None
+        add_video_service(self.grpc, lambda: self.video_core)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
         self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
+        self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.NOT_SERVING)
         try:
             from grpc_reflection.v1alpha import reflection
 
-            names = (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)
+            names = (SERVICE_NAME, VIDEO_SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)
             reflection.enable_server_reflection(names, self.grpc)
         except ImportError:  # reflection is part of the server extra; optional here
             pass
@@ -359,7 +369,11 @@ class RewardServer:
             if self.metrics is not None and method.endswith("/Score"):
                 self.metrics.observe_request("grpc", "UNAUTHENTICATED", 0.0, 0)
 
-        return [TokenInterceptor(self.config.token, {SERVICE_NAME}, on_reject=rejected)]
+        return [
+            TokenInterceptor(
+                self.config.token, {SERVICE_NAME, VIDEO_SERVICE_NAME}, on_reject=rejected
+            )
+        ]
 
     def _set_health(self, status) -> None:
         self.health.set("", status)
@@ -385,6 +399,13 @@ class RewardServer:
             if self.config.warmup:
                 core.warmup()
             self.core = core
+            if self.config.video_scorer != "off":
+                c = self.config
+                video = VideoCore(build_video_scorer(c, c.device, c.dtype), c, c.limits)
+                if c.warmup:
+                    video.warmup()
+                self.video_core = video
+                self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
             self._set_health(health_pb2.HealthCheckResponse.SERVING)
         except BaseException as e:  # reported by wait_ready / the serve command
             self.load_error = e
@@ -407,3 +428,5 @@ class RewardServer:
         self.grpc.stop(grace).wait()
         if self.core is not None:
             self.core.close()
+        if self.video_core is not None:
+            self.video_core.close_all()

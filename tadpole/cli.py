@@ -189,6 +189,12 @@ def _make_tiny_model(args: argparse.Namespace) -> int:
     from tadpole.server.tiny import make_tiny_model
 
     offline()
+    if args.video:
+        from tadpole.server.video import make_tiny_video_model
+
+        out = make_tiny_video_model(args.dir, resolution=args.resolution, seed=args.seed)
+        print(f"wrote a tiny random-weight AnimateDiff pipeline ({args.resolution}px) to {out}")
+        return 0
     out = make_tiny_model(
         args.dir, resolution=args.resolution, prediction_type=args.prediction_type, seed=args.seed
     )
@@ -272,13 +278,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--prediction-type", default="epsilon", choices=["epsilon", "v_prediction", "sample"]
     )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
+    p.add_argument("--video", action="store_true", help="write a tiny AnimateDiff pipeline instead")
     p.set_defaults(fn=_make_tiny_model)
 
     for name, (_, summary) in DELEGATED.items():
         sub.add_parser(name, help=summary, add_help=False)
 
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
-    p.add_argument("name", help="batching | overhead | noise-samples | gpu-unet | all")
+    p.add_argument(
+        "name",
+        help="batching | overhead | noise-samples | actor | learner | video | gpu-unet | all",
+    )
     p.add_argument("rest", nargs=argparse.REMAINDER, help="benchmark options (see --help)")
     p.set_defaults(fn=_bench)
     return parser

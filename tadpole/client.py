@@ -58,7 +58,7 @@ _SERVICE_CONFIG = {
     "loadBalancingConfig": [{"round_robin": {}}],
     "methodConfig": [
         {
-            "name": [{"service": SERVICE}],
+            "name": [{"service": SERVICE}, {"service": "tadpole.v1.VideoRewardService"}],
             "waitForReady": True,
             "retryPolicy": {
                 "maxAttempts": 5,
@@ -331,6 +331,13 @@ class RewardClient(_ClientBase):
         finally:
             for call in calls:
                 call.cancel()  # a no-op for finished calls; drops the rest after an error
+
+    def video_session(self, prompt: str, n: int, stride: int, **kwargs):
+        """A streaming Video-TADPoLe session on this client's channel: send each frame once,
+        get per-step rewards as they become final (see `tadpole.video_client.VideoSession`)."""
+        from tadpole.video_client import video_session
+
+        return video_session(self.channel, prompt, n, stride, **kwargs)
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         """Block until the server's health check says SERVING."""

@@ -222,3 +222,33 @@ def test_reflection_lists_the_services(serve):
     )
     names = {s.name for r in responses for s in r.list_services_response.service}
     assert {"tadpole.v1.RewardService", "grpc.health.v1.Health"} <= names
+
+
+def test_tadpole_serve_also_streams_video_rewards_on_the_same_port(serve):
+    """`--video-scorer mock`: the video service is on the reward server's port, and its
+    health turns SERVING with the rest; a client session gets one reward per step."""
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from tadpole.client import RewardClient
+
+    server = serve(video_scorer="mock")
+    frames = np.random.default_rng(1).integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    with RewardClient(f"127.0.0.1:{server.port}", timeout_s=30) as client:
+        health = health_pb2_grpc.HealthStub(client.channel)
+        status = health.Check(
+            health_pb2.HealthCheckRequest(service="tadpole.v1.VideoRewardService"), timeout=5
+        )
+        assert status.status == health_pb2.HealthCheckResponse.SERVING
+        with client.video_session("a dog walking", 4, 2, episode_length=6, seed=3) as session:
+            finals = [f for frame in frames for f in session.send(frame)]
+            finals += session.end()
+        rewards = session.rewards()
+    assert sorted(step for step, _ in finals) == list(range(6))
+    assert rewards.shape == (6,) and np.isfinite(rewards).all()
+    again = serve(video_scorer="off")
+    with grpc.insecure_channel(f"127.0.0.1:{again.port}") as channel:
+        status = health_pb2_grpc.HealthStub(channel).Check(
+            health_pb2.HealthCheckRequest(service="tadpole.v1.VideoRewardService"), timeout=5
+        )
+    assert status.status == health_pb2.HealthCheckResponse.NOT_SERVING

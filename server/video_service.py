@@ -1,0 +1,699 @@
+"""The streaming video reward service: sessions of sliding windows over gRPC.
+
+A `ScoreVideo` stream is one episode. The actor sends a start message, then each frame once,
+then an end message. The server encodes each frame once (VAE, batched across sessions), keeps
+the session's last n latents, scores a window every `stride` frames (UNet, batched across
+sessions), and answers every frame with the steps whose rewards just became final
+(`SlidingWindowReward`). The end message forces the last window and finishes every step.
+
+Sessions are bounded in number (RESOURCE_EXHAUSTED beyond) and in idle time
+(DEADLINE_EXCEEDED once no message came for that long); a broken or cancelled stream frees
+its session at once. Bad input gets INVALID_ARGUMENT with a one-line reason and ends only its
+own stream. `ScoreClip` scores a recorded episode in one call with the same seeds, so a clip
+and a stream of the same frames and seed give the same rewards.
+
+The servicer is attached to any grpc.server with `add_video_service(server, ready)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import secrets
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent import futures
+from dataclasses import dataclass, field
+from typing import Literal
+
+import grpc
+import numpy as np
+import torch
+
+from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
+from tadpole.server.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
+from tadpole.server.requests import MAX_WEIGHT, InvalidRequest, Limits
+from tadpole.server.reward import W_ALIGN, W_REC
+from tadpole.server.scorer import NOISE_RANGE_VIDEO, FrameTerms, ScorerInfo
+from tadpole.server.video import (
+    MOTION_ADAPTER,
+    UNCOND_PROMPT_VIDEO,
+    VIDEO_BASE_MODEL,
+    ClipScore,
+    EncodeJob,
+    VideoScorer,
+    WindowJob,
+    frame_seed,
+    score_episode,
+    window_seed,
+)
+from tadpole.server.windows import SlidingWindowReward, Window
+from tadpole.wire import WireError, decode_frames
+
+log = logging.getLogger("tadpole.server.video")
+
+VIDEO_SERVICE_NAME = video_pb2.DESCRIPTOR.services_by_name["VideoRewardService"].full_name
+
+
+@dataclass(frozen=True)
+class VideoServeConfig:
+    """The video reward service (Video-TADPoLe): model, sessions, batching, defaults."""
+
+    video_scorer: Literal["off", "mock", "diffusion"] = field(
+        default="off", metadata={"help": "video scorer: off, mock (no model) or diffusion"}
+    )
+    video_model: str = field(
+        default=VIDEO_BASE_MODEL,
+        metadata={"help": "AnimateDiff pipeline folder, or SD 1.5-class base folder / Hub id"},
+    )
+    video_motion_adapter: str | None = field(
+        default=None,
+        metadata={"help": f"MotionAdapter folder or Hub id for a base model ({MOTION_ADAPTER})"},
+    )
+    video_uncond_prompt: str = field(
+        default=UNCOND_PROMPT_VIDEO, metadata={"help": "unconditional (negative) prompt"}
+    )
+    video_max_sessions: int = field(
+        default=32, metadata={"help": "concurrent video sessions (streams) before refusing"}
+    )
+    video_idle_timeout_s: float = field(
+        default=60.0, metadata={"help": "drop a session after this long without a message"}
+    )
+    video_max_window: int = field(default=16, metadata={"help": "largest window size n"})
+    video_max_episode_frames: int = field(
+        default=10_000, metadata={"help": "frames per streamed episode"}
+    )
+    video_max_clip_frames: int = field(default=256, metadata={"help": "frames per ScoreClip"})
+    video_max_batch_frames: int = field(
+        default=64, metadata={"help": "window frames (windows x n) per UNet call"}
+    )
+    video_encode_batch: int = field(default=32, metadata={"help": "frames per VAE call"})
+    video_max_delay_ms: float = field(
+        default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
+    )
+    video_noise_range: tuple[int, int] = field(
+        default=NOISE_RANGE_VIDEO, metadata={"help": "default noise-level range [low, high)"}
+    )
+    video_w_align: float = field(default=W_ALIGN, metadata={"help": "default w_align (w1)"})
+    video_w_rec: float = field(default=W_REC, metadata={"help": "default w_rec (w2)"})
+    video_mock_latency_ms: float = field(
+        default=0.0, metadata={"help": "mock video scorer: simulated model time per pass"}
+    )
+
+
+def build_video_scorer(
+    config: VideoServeConfig, device: str = "auto", dtype: str = "auto"
+) -> VideoScorer:
+    """The video scorer a config names (imports torch-heavy code only when needed)."""
+    if config.video_scorer == "mock":
+        from tadpole.server.video import MockVideoScorer
+
+        return MockVideoScorer(latency_s=config.video_mock_latency_ms / 1000.0)
+    if config.video_scorer == "off":
+        raise ValueError("the video scorer is off")
+    from tadpole.server.video import VideoDiffusionScorer
+
+    return VideoDiffusionScorer(
+        config.video_model,
+        motion_adapter=config.video_motion_adapter,
+        device=device,
+        dtype=dtype,  # type: ignore[arg-type]
+        uncond_prompt=config.video_uncond_prompt,
+    )
+
+
+# -- sessions ----------------------------------------------------------------------------------
+
+
+class SessionLimit(RuntimeError):
+    """Every session slot is taken."""
+
+
+@dataclass(frozen=True)
+class SessionParams:
+    """A validated start message."""
+
+    prompt: str
+    n: int
+    stride: int
+    seed: int
+    episode_length: int | None
+    noise_range: tuple[int, int]
+    w_align: float
+    w_rec: float
+
+
+@dataclass
+class VideoSession:
+    """One episode's state: its aggregator, its last n latents and its frame size."""
+
+    id: int
+    params: SessionParams
+    agg: SlidingWindowReward
+    latents: deque[torch.Tensor]
+    last_active: float
+    cancel: Callable[[], object] | None = None
+    frame_shape: tuple[int, ...] | None = None
+
+
+class SessionStore:
+    """Live sessions, bounded in number; sessions idle too long are reaped to make room."""
+
+    def __init__(
+        self,
+        max_sessions: int,
+        idle_timeout_s: float,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        if max_sessions < 1 or idle_timeout_s <= 0:
+            raise ValueError("max_sessions must be >= 1 and idle_timeout_s > 0")
+        self.max_sessions = max_sessions
+        self.idle_timeout_s = idle_timeout_s
+        self.clock = clock
+        self.opened = 0
+        self.expired = 0
+        self._sessions: dict[int, VideoSession] = {}
+        self._lock = threading.Lock()
+        self._next_id = 0
+
+    def __len__(self) -> int:
+        return len(self._sessions)
+
+    def open(
+        self, params: SessionParams, cancel: Callable[[], object] | None = None
+    ) -> VideoSession:
+        """A new session; raises SessionLimit when every slot is taken by a live session."""
+        self.reap()
+        with self._lock:
+            if len(self._sessions) >= self.max_sessions:
+                raise SessionLimit(
+                    f"{len(self._sessions)} video sessions are open; the limit is "
+                    f"{self.max_sessions}"
+                )
+            self._next_id += 1
+            session = VideoSession(
+                id=self._next_id,
+                params=params,
+                agg=SlidingWindowReward(
+                    params.n,
+                    params.stride,
+                    params.episode_length,
+                    w_align=params.w_align,
+                    w_rec=params.w_rec,
+                ),
+                latents=deque(maxlen=params.n),
+                last_active=self.clock(),
+                cancel=cancel,
+            )
+            self._sessions[session.id] = session
+            self.opened += 1
+            return session
+
+    def touch(self, session: VideoSession) -> None:
+        """Mark a session active now."""
+        session.last_active = self.clock()
+
+    def close(self, session: VideoSession) -> bool:
+        """Free a session (idempotent); True if it was open."""
+        with self._lock:
+            return self._sessions.pop(session.id, None) is not None
+
+    def reap(self) -> list[VideoSession]:
+        """Free (and cancel) every session idle for longer than the timeout."""
+        now = self.clock()
+        with self._lock:
+            idle = [s for s in self._sessions.values() if now - s.last_active > self.idle_timeout_s]
+            for s in idle:
+                del self._sessions[s.id]
+            self.expired += len(idle)
+        for s in idle:
+            if s.cancel is not None:
+                s.cancel()
+        return idle
+
+
+# -- the core ----------------------------------------------------------------------------------
+
+
+@dataclass
+class VideoStats:
+    """Counters, read by benchmarks and logs; `add` is thread-safe."""
+
+    frames_received: int = 0
+    """Frames that arrived over the wire (streams and clips)."""
+    frames_encoded: int = 0
+    """Frames through the VAE."""
+    windows_scored: int = 0
+    """Windows through the UNet."""
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def add(self, name: Literal["frames_received", "frames_encoded", "windows_scored"], k: int):
+        with self._lock:
+            setattr(self, name, getattr(self, name) + k)
+
+
+class _BatchedScorer:
+    """A VideoScorer whose calls go through the core's batchers (shared by all sessions)."""
+
+    def __init__(self, core: VideoCore, deadline: float | None):
+        self.core = core
+        self.deadline = deadline
+        self.info = core.scorer.info
+        self.latent_shape = core.scorer.latent_shape
+        self.max_window = core.scorer.max_window
+
+    def _wait(self, future: futures.Future):
+        remaining = None if self.deadline is None else self.deadline - time.monotonic()
+        return future.result(timeout=remaining)
+
+    def encode(self, jobs: Sequence[EncodeJob]) -> list[torch.Tensor]:
+        encoder = self.core.encoder
+        pending = [encoder.submit(j, size=len(j.seeds), deadline=self.deadline) for j in jobs]
+        out = [self._wait(f) for f in pending]
+        self.core.stats.add("frames_encoded", sum(len(j.seeds) for j in jobs))
+        return out
+
+    def score_windows(self, jobs: Sequence[WindowJob]) -> list[FrameTerms]:
+        pending = [self.core.windows.submit(j, size=j.n, deadline=self.deadline) for j in jobs]
+        out = [self._wait(f) for f in pending]
+        self.core.stats.add("windows_scored", len(jobs))
+        return out
+
+
+class VideoCore:
+    """The video scorer behind two batchers (VAE, UNet) and the session store."""
+
+    def __init__(self, scorer: VideoScorer, config: VideoServeConfig, limits: Limits | None = None):
+        self.scorer = scorer
+        self.config = config
+        self.limits = limits or Limits()
+        self.max_window = min(config.video_max_window, scorer.max_window)
+        self.sessions = SessionStore(config.video_max_sessions, config.video_idle_timeout_s)
+        self.stats = VideoStats()
+        delay = config.video_max_delay_ms / 1000.0
+        queue_size = 4 * config.video_max_sessions + 64  # a session waits on one job at a time
+        self.encoder: DynamicBatcher[EncodeJob, torch.Tensor] = DynamicBatcher(
+            scorer.encode,
+            max_batch=config.video_encode_batch,
+            max_delay_s=delay,
+            max_queue=queue_size,
+            name="tadpole-video-vae",
+        )
+        self.windows: DynamicBatcher[WindowJob, FrameTerms] = DynamicBatcher(
+            scorer.score_windows,
+            max_batch=config.video_max_batch_frames,
+            max_delay_s=delay,
+            max_queue=queue_size,
+            name="tadpole-video-unet",
+        )
+
+    @property
+    def info(self) -> ScorerInfo:
+        return self.scorer.info
+
+    def parse_params(
+        self,
+        *,
+        prompt: str,
+        window: int,
+        stride: int,
+        seed: int | None,
+        episode_length: int,
+        noise_range: tuple[int, int] | None,
+        w_align: float | None,
+        w_rec: float | None,
+    ) -> SessionParams:
+        """Plain start values -> SessionParams, or InvalidRequest saying why not."""
+        if not prompt or not prompt.strip():
+            raise InvalidRequest("prompt is empty")
+        if len(prompt) > self.limits.max_prompt_chars:
+            raise InvalidRequest(
+                f"prompt has {len(prompt)} characters; the limit is {self.limits.max_prompt_chars}"
+            )
+        if not 1 <= window <= self.max_window:
+            raise InvalidRequest(f"window n must be in [1, {self.max_window}], got {window}")
+        if not 1 <= stride <= window:
+            raise InvalidRequest(
+                f"stride must be in [1, n={window}] (a larger one leaves frames unscored), "
+                f"got {stride}"
+            )
+        if episode_length > self.config.video_max_episode_frames:
+            raise InvalidRequest(
+                f"episode_length {episode_length} exceeds the limit of "
+                f"{self.config.video_max_episode_frames} frames"
+            )
+        low, high = noise_range or self.config.video_noise_range
+        t_max = self.scorer.info.num_train_timesteps
+        if not 0 <= low < high <= t_max:
+            raise InvalidRequest(
+                f"noise_range [{low}, {high}) must satisfy 0 <= low < high <= {t_max}"
+            )
+        return SessionParams(
+            prompt=prompt,
+            n=int(window),
+            stride=int(stride),
+            seed=int(seed) if seed is not None else secrets.randbits(64),
+            episode_length=int(episode_length) or None,
+            noise_range=(int(low), int(high)),
+            w_align=_weight("w_align", w_align, self.config.video_w_align),
+            w_rec=_weight("w_rec", w_rec, self.config.video_w_rec),
+        )
+
+    def open(self, params: SessionParams, cancel: Callable[[], object] | None = None):
+        """A new session; raises SessionLimit."""
+        return self.sessions.open(params, cancel)
+
+    def close(self, session: VideoSession) -> None:
+        """Free a session (idempotent)."""
+        self.sessions.close(session)
+
+    def _decode_frame(self, session: VideoSession, data: bytes, shape: list[int]) -> np.ndarray:
+        """One frame's bytes -> (1, H, W, 3), the session's size, or InvalidRequest."""
+        k = session.agg.frames
+        if len(shape) != 3:
+            raise InvalidRequest(f"frame {k}: shape must be (H, W, 3), got {shape}")
+        try:
+            frame = decode_frames(
+                data, [1, *shape], max_frames=1, max_side=self.limits.max_frame_side
+            )
+        except WireError as e:
+            raise InvalidRequest(f"frame {k}: {e}") from None
+        if session.frame_shape is None:
+            session.frame_shape = tuple(shape)
+        elif tuple(shape) != session.frame_shape:
+            h, w, _ = session.frame_shape
+            raise InvalidRequest(
+                f"frame {k} is {shape[0]}x{shape[1]}; this session's frames are {h}x{w}"
+            )
+        limit = session.params.episode_length or self.config.video_max_episode_frames
+        if k >= limit:
+            what = "episode_length" if session.params.episode_length else "the server's limit"
+            raise InvalidRequest(f"frame {k} is one too many: {what} is {limit} frames")
+        return frame
+
+    def push(
+        self, session: VideoSession, data: bytes, shape: list[int], deadline: float | None = None
+    ) -> list[tuple[int, float]]:
+        """Take one frame: encode it once, score the window it closes; the new final steps."""
+        self.sessions.touch(session)
+        frame = self._decode_frame(session, data, shape)
+        self.stats.add("frames_received", 1)
+        k = session.agg.frames
+        scorer = _BatchedScorer(self, deadline)
+        seeds = np.array([frame_seed(session.params.seed, k)], dtype=np.uint64)
+        session.latents.append(scorer.encode([EncodeJob(frame, seeds)])[0][0])
+        self._score(session, session.agg.add_frame(), scorer)
+        self.sessions.touch(session)
+        return session.agg.take_final()
+
+    def finish(self, session: VideoSession, deadline: float | None = None):
+        """Episode end: score the forced final window; every remaining step, now final."""
+        self.sessions.touch(session)
+        try:
+            windows = session.agg.end()
+        except ValueError as e:  # ended before its promised episode_length
+            raise InvalidRequest(str(e)) from None
+        self._score(session, windows, _BatchedScorer(self, deadline))
+        return session.agg.take_final()
+
+    def _score(self, session: VideoSession, windows: list[Window], scorer: _BatchedScorer) -> None:
+        """Score windows of the session's cached latents (the newest ones) into its aggregator."""
+        p = session.params
+        for w in windows:
+            cached = list(session.latents)[-w.length :]
+            latents = torch.stack(cached)  # (length, C, h, w)
+            job = WindowJob(
+                latents, p.prompt, window_seed(p.seed, w.stop), p.noise_range, p.w_align, p.w_rec
+            )
+            terms = scorer.score_windows([job])[0]
+            session.agg.add_terms(w, terms.align, terms.rec)
+
+    def score_clip(
+        self, frames: np.ndarray, params: SessionParams, deadline: float | None = None
+    ) -> ClipScore:
+        """A recorded episode (T, H, W, 3), scored offline through the shared batchers."""
+        self.stats.add("frames_received", int(frames.shape[0]))
+        return score_episode(
+            _BatchedScorer(self, deadline),
+            frames,
+            params.prompt,
+            params.n,
+            params.stride,
+            params.seed,
+            noise_range=params.noise_range,
+            w_align=params.w_align,
+            w_rec=params.w_rec,
+            encode_chunk=self.config.video_encode_batch,
+        )
+
+    def warmup(self) -> None:
+        """Encode two dummy frames and score them as one window, so first calls pay no start-up."""
+        frames = np.zeros((2, 64, 64, 3), np.uint8)
+        latents = self.scorer.encode([EncodeJob(frames, np.zeros(2, np.uint64))])[0]
+        self.scorer.score_windows([WindowJob(latents, "warm-up", 0)])
+
+    def close_all(self) -> None:
+        self.encoder.close()
+        self.windows.close()
+
+
+def _weight(name: str, value: float | None, default: float) -> float:
+    if value is None:
+        return default
+    if not math.isfinite(value) or not 0.0 <= value <= MAX_WEIGHT:
+        raise InvalidRequest(f"{name} must be finite and in [0, {MAX_WEIGHT:g}], got {value}")
+    return float(value)
+
+
+# -- the gRPC shell ----------------------------------------------------------------------------
+
+_IDLE, _CLOSED, _GONE = object(), object(), object()
+
+
+class _Inbox:
+    """Reads a request stream on its own thread, so the handler can wait with a timeout.
+
+    The queue is small: a client that sends faster than frames are scored is held back by
+    gRPC flow control, not buffered without bound.
+    """
+
+    def __init__(self, requests: Iterator, size: int = 4):
+        self._queue: queue.Queue = queue.Queue(maxsize=size)
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(
+            target=self._read, args=(requests,), name="tadpole-video-inbox", daemon=True
+        )
+        self._thread.start()
+
+    def _put(self, item) -> None:
+        while not self._stopped.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def _read(self, requests: Iterator) -> None:
+        try:
+            for message in requests:
+                self._put(message)
+                if self._stopped.is_set():
+                    return
+            self._put(_CLOSED)  # the client half-closed
+        except Exception:  # grpc.RpcError when the client cancels or the stream breaks
+            self._put(_GONE)
+
+    def get(self, timeout: float):
+        """The next request, or _CLOSED, _GONE, or _IDLE after `timeout` seconds."""
+        try:
+            return self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return _IDLE
+
+    def stop(self) -> None:
+        self._stopped.set()
+
+
+def _noise_range(msg) -> tuple[int, int] | None:
+    return (msg.noise_range.low, msg.noise_range.high) if msg.HasField("noise_range") else None
+
+
+def _opt(msg, name: str):
+    return getattr(msg, name) if msg.HasField(name) else None
+
+
+def _deadline(context: grpc.ServicerContext) -> float | None:
+    """The call's deadline as a time.monotonic() instant; None when it has none."""
+    remaining = context.time_remaining()
+    if remaining is None or remaining > 1e7:  # no deadline reads as "practically forever"
+        return None
+    return time.monotonic() + remaining
+
+
+def _steps(finals: list[tuple[int, float]]) -> dict:
+    return {"steps": [k for k, _ in finals], "rewards": [r for _, r in finals]}
+
+
+class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
+    """gRPC shell: decode, validate, drive the session, encode."""
+
+    def __init__(self, ready: Callable[[], VideoCore | None]):
+        self._ready = ready
+
+    def _core(self, context: grpc.ServicerContext) -> VideoCore:
+        core = self._ready()
+        if core is None:
+            context.abort(grpc.StatusCode.UNAVAILABLE, "the video model is still loading; retry")
+        assert core is not None
+        return core
+
+    def ScoreVideo(self, request_iterator, context: grpc.ServicerContext):
+        core = self._core(context)
+        idle_s = core.config.video_idle_timeout_s
+        inbox = _Inbox(request_iterator)
+        session: VideoSession | None = None
+        try:
+            first = inbox.get(idle_s)
+            if first is _IDLE:
+                context.abort(
+                    grpc.StatusCode.DEADLINE_EXCEEDED, f"no start message in {idle_s:g} s"
+                )
+            if first is _GONE or first is _CLOSED:
+                return
+            if first.WhichOneof("message") != "start":
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT, "the first message must be a start message"
+                )
+            session = self._open(core, first.start, context)
+            yield video_pb2.VideoResponse(started=_started(session.params))
+            while True:
+                message = inbox.get(idle_s)
+                if message is _GONE:
+                    return  # the client went away; finally frees the session
+                if message is _IDLE or message is _CLOSED:
+                    why = (
+                        f"no message for {idle_s:g} s (the session idle limit)"
+                        if message is _IDLE
+                        else "the stream closed before an end message"
+                    )
+                    code = (
+                        grpc.StatusCode.DEADLINE_EXCEEDED
+                        if message is _IDLE
+                        else grpc.StatusCode.INVALID_ARGUMENT
+                    )
+                    context.abort(code, f"{why}; the session was dropped")
+                kind = message.WhichOneof("message")
+                if kind == "frame":
+                    finals = self._call(
+                        context,
+                        core.push,
+                        session,
+                        message.frame.frame,
+                        list(message.frame.shape),
+                        _deadline(context),
+                    )
+                    yield video_pb2.VideoResponse(frames=session.agg.frames, **_steps(finals))
+                elif kind == "end":
+                    finals = self._call(context, core.finish, session, _deadline(context))
+                    yield video_pb2.VideoResponse(
+                        frames=session.agg.frames, done=True, **_steps(finals)
+                    )
+                    return
+                else:
+                    context.abort(
+                        grpc.StatusCode.INVALID_ARGUMENT,
+                        "start may only be the first message of a stream",
+                    )
+        finally:
+            inbox.stop()
+            if session is not None:
+                core.close(session)
+
+    def _open(self, core: VideoCore, start, context: grpc.ServicerContext) -> VideoSession:
+        try:
+            params = core.parse_params(
+                prompt=start.prompt,
+                window=start.window,
+                stride=start.stride,
+                seed=_opt(start, "seed"),
+                episode_length=start.episode_length,
+                noise_range=_noise_range(start),
+                w_align=_opt(start, "w_align"),
+                w_rec=_opt(start, "w_rec"),
+            )
+        except InvalidRequest as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        try:
+            session = core.open(params, cancel=context.cancel)
+        except SessionLimit as e:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{e}; retry later")
+        context.add_callback(lambda: core.close(session))  # broken stream: free at once
+        return session
+
+    def _call(self, context: grpc.ServicerContext, fn, *args):
+        """Run a core step, mapping its failures to one-line statuses."""
+        try:
+            return fn(*args)
+        except InvalidRequest as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        except QueueFull as e:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{e}; retry with backoff")
+        except (DeadlineExpired, futures.TimeoutError):
+            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed before scoring")
+        except BatcherClosed:
+            context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
+        except Exception as e:
+            log.exception("video scoring failed")
+            context.abort(grpc.StatusCode.INTERNAL, f"scoring failed: {type(e).__name__}")
+
+    def ScoreClip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
+        core = self._core(context)
+        try:
+            frames = decode_frames(
+                request.frames,
+                list(request.shape),
+                max_frames=core.config.video_max_clip_frames,
+                max_side=core.limits.max_frame_side,
+            )
+            params = core.parse_params(
+                prompt=request.prompt,
+                window=request.window,
+                stride=request.stride,
+                seed=_opt(request, "seed"),
+                episode_length=0,
+                noise_range=_noise_range(request),
+                w_align=_opt(request, "w_align"),
+                w_rec=_opt(request, "w_rec"),
+            )
+        except WireError as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        except InvalidRequest as e:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        result = self._call(context, core.score_clip, frames, params, _deadline(context))
+        return video_pb2.ScoreClipResponse(
+            rewards=result.rewards.tolist(), seed=params.seed, windows=len(result.windows)
+        )
+
+
+def _started(p: SessionParams) -> video_pb2.VideoStarted:
+    return video_pb2.VideoStarted(
+        seed=p.seed,
+        window=p.n,
+        stride=p.stride,
+        episode_length=p.episode_length or 0,
+        noise_range=reward_pb2.NoiseRange(low=p.noise_range[0], high=p.noise_range[1]),
+        w_align=p.w_align,
+        w_rec=p.w_rec,
+    )
+
+
+def add_video_service(grpc_server: grpc.Server, ready: Callable[[], VideoCore | None]) -> None:
+    """Attach the video servicer to a grpc.server; `ready()` is None while the model loads.
+
+    Each open stream holds one of the server's worker threads for its lifetime: give the
+    server at least video_max_sessions threads more than its unary load needs.
+    """
+    video_pb2_grpc.add_VideoRewardServiceServicer_to_server(VideoRewardServicer(ready), grpc_server)

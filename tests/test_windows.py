@@ -1,0 +1,206 @@
+"""The sliding-window aggregator against a brute-force reference written here, from the rule.
+
+The reference knows nothing of the aggregator's bookkeeping: it lists every window an
+episode of length T gets, averages each step over the windows that contain it, and calls a
+step final when no way the episode could still go (every possible end) has a window with
+that step left to score. Finals are released in step order, so the aggregator must release
+exactly the longest final prefix.
+"""
+
+from __future__ import annotations
+
+import itertools
+import random
+
+import numpy as np
+import pytest
+
+from tadpole.server.windows import SlidingWindowReward, Window, window_schedule
+
+W1, W2 = 2000.0, 200.0
+
+
+def ref_windows(t_len: int, n: int, s: int) -> set[tuple[int, int]]:
+    """Brute force: windows [stop - n, stop) for stops n, n+s, ... <= T, and one at T."""
+    stops = {e for e in range(1, t_len + 1) if e >= n and (e - n) % s == 0} | {t_len}
+    return {(max(0, e - n), e) for e in stops}
+
+
+def ref_symlog(x: np.ndarray) -> np.ndarray:
+    return np.sign(x) * np.log(1.0 + np.abs(x))
+
+
+def ref_rewards(t_len, n, s, terms) -> np.ndarray:
+    """Step k: mean over windows containing k of symlog(w1 align[pos]) + symlog(w2 rec[pos])."""
+    out = []
+    for k in range(t_len):
+        vals = []
+        for start, stop in ref_windows(t_len, n, s):
+            if start <= k < stop:
+                a, r = terms[(start, stop)]
+                pos = k - start
+                vals.append(ref_symlog(W1 * a[pos]) + ref_symlog(W2 * r[pos]))
+        out.append(np.mean(vals))
+    return np.array(out)
+
+
+def ref_final(frames, ended, known_t, n, s, scored) -> set[int]:
+    """Steps no possible continuation could still change (all their windows scored)."""
+    if ended:
+        ends = [frames]
+    elif known_t is not None:
+        ends = [known_t]
+    else:
+        ends = list(range(max(frames, 1), frames + n + s + 2))  # later ends add nothing
+    final = set()
+    for k in range(frames):
+        needed = set()
+        for t_len in ends:
+            needed |= {w for w in ref_windows(t_len, n, s) if w[0] <= k < w[1]}
+        # a window stopping past the frames seen so far is not scorable yet
+        if needed <= scored:
+            final.add(k)
+    return final
+
+
+def random_terms(t_len, n, s, seed):
+    rng = np.random.default_rng(seed)
+    terms = {}
+    for w in sorted(ref_windows(t_len, n, s)):
+        length = w[1] - w[0]
+        terms[w] = (rng.uniform(0, 1e-3, length), rng.normal(0, 1e-3, length))
+    return terms
+
+
+CASES = [
+    (n, s, t_len)
+    for n in (1, 2, 4, 8)
+    for s in sorted({1, max(1, n // 2), n})
+    for t_len in sorted({1, n - 1, n, 3 * s, 3 * s + 1, 2 * n + 1, 17} - {0})
+]
+
+
+def drive(n, s, t_len, terms, *, known: bool, delay: int, seed: int):
+    """Feed frames; score issued windows `delay` events late, in a shuffled order."""
+    agg = SlidingWindowReward(n, s, t_len if known else None, w_align=W1, w_rec=W2)
+    rng = random.Random(seed)
+    queue: list[Window] = []
+    scored: set[tuple[int, int]] = set()
+    finals: list[tuple[int, float]] = []
+
+    def check():
+        finals.extend(agg.take_final())
+        final = ref_final(agg.frames, agg.ended, t_len if known else None, n, s, scored)
+        released = next(m for m in itertools.count() if m not in final)  # in step order
+        assert [k for k, _ in finals] == list(range(released)), (agg.frames, sorted(scored))
+
+    def score_some(keep: int):
+        rng.shuffle(queue)
+        while len(queue) > keep:
+            w = queue.pop()
+            agg.add_terms(w, *terms[(w.start, w.stop)])
+            scored.add((w.start, w.stop))
+            check()
+
+    for _ in range(t_len):
+        queue += agg.add_frame()
+        check()
+        score_some(delay)
+    queue += agg.end()
+    check()
+    score_some(0)
+    return agg, finals
+
+
+@pytest.mark.parametrize("n,s,t_len", CASES)
+def test_aggregator_matches_brute_force(n, s, t_len):
+    terms = random_terms(t_len, n, s, seed=n * 1000 + s * 100 + t_len)
+    expect = ref_rewards(t_len, n, s, terms)
+    issued = {(w.start, w.stop) for w in window_schedule(t_len, n, s)}
+    assert issued == ref_windows(t_len, n, s)
+    for known, delay in itertools.product((False, True), (0, 2)):
+        agg, finals = drive(n, s, t_len, terms, known=known, delay=delay, seed=t_len)
+        assert agg.done and agg.final_steps == t_len
+        assert [k for k, _ in finals] == list(range(t_len)), "each step once, in order"
+        np.testing.assert_allclose([r for _, r in finals], expect, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(agg.rewards(), expect, rtol=1e-12, atol=1e-12)
+
+
+def test_n1_is_per_frame_scoring():
+    """n = 1, stride 1: one window per frame, and the step's reward is that frame's reward."""
+    rng = np.random.default_rng(0)
+    agg = SlidingWindowReward(1, 1, w_align=W1, w_rec=W2)
+    for k in range(6):
+        (w,) = agg.add_frame()
+        assert w == Window(k, k + 1)
+        a, r = rng.uniform(0, 1e-3, 1), rng.normal(0, 1e-3, 1)
+        agg.add_terms(w, a, r)
+        (final,) = agg.take_final()
+        assert final[0] == k
+        assert final[1] == pytest.approx(ref_symlog(W1 * a[0]) + ref_symlog(W2 * r[0]))
+    assert agg.end() == []
+
+
+def test_first_frames_and_short_episodes_are_defined():
+    # The first window covers frames 0..n-1 alone: step 0's reward is one window's.
+    assert window_schedule(10, 4, 2)[0] == Window(0, 4)
+    # An episode shorter than n is ONE short window of all its frames.
+    assert window_schedule(3, 8, 4) == [Window(0, 3)]
+    # A final window is forced at the end when the stride schedule misses it.
+    assert window_schedule(7, 4, 2) == [Window(0, 4), Window(2, 6), Window(3, 7)]
+    assert window_schedule(8, 4, 2) == [Window(0, 4), Window(2, 6), Window(4, 8)]
+
+
+def test_delay_of_finality_with_and_without_a_known_length():
+    """Unknown length: step k is final once the window stopping at k + n - 1 (or later) is in."""
+    n, s = 4, 2
+    for known in (None, 12):
+        agg = SlidingWindowReward(n, s, known)
+        final_after: dict[int, int] = {}
+        for frame in range(12):
+            for w in agg.add_frame():
+                agg.add_terms(w, np.zeros(w.length), np.zeros(w.length))
+            for k, _ in agg.take_final():
+                final_after[k] = frame
+        lags = [final_after[k] - k for k in final_after]
+        assert max(lags) <= n + s - 2 and min(lags) >= 0
+        # a known length finishes at its last frame; an unknown one waits for end()
+        assert len(final_after) == 12 if known else 0 < len(final_after) < 12
+
+
+BAD = [
+    ((0, 1), "window size n must be at least 1"),
+    ((4, 0), r"stride must be in \[1, n=4\]"),
+    ((4, 5), r"stride must be in \[1, n=4\]"),
+    ((4, 2, 0), "episode_length must be at least 1"),
+]
+
+
+@pytest.mark.parametrize("args,match", BAD)
+def test_bad_parameters_are_refused(args, match):
+    with pytest.raises(ValueError, match=match):
+        SlidingWindowReward(*args)
+
+
+def test_misuse_is_refused_with_a_reason():
+    agg = SlidingWindowReward(2, 1, 2)
+    assert agg.add_frame() == []
+    (w,) = agg.add_frame()
+    with pytest.raises(ValueError, match="only 2 frames"):
+        agg.add_frame()
+    with pytest.raises(ValueError, match="needs 2 align and rec terms"):
+        agg.add_terms(w, np.zeros(3), np.zeros(3))
+    agg.add_terms(w, np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="already scored"):
+        agg.add_terms(w, np.zeros(2), np.zeros(2))
+    with pytest.raises(ValueError, match="only 2 frames"):
+        agg.add_frame()
+    unknown = SlidingWindowReward(2, 1)
+    unknown.add_frame()
+    unknown.end()
+    with pytest.raises(ValueError, match="has ended"):
+        unknown.add_frame()
+    early = SlidingWindowReward(2, 1, 5)
+    early.add_frame()
+    with pytest.raises(ValueError, match="ended after 1 frames but episode_length is 5"):
+        early.end()
