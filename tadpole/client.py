@@ -467,7 +467,7 @@ class AsyncRewardClient(_ClientBase):
 
 def __getattr__(name: str) -> Any:
     """The Gymnasium wrappers, imported on first use (gymnasium is an optional dependency)."""
-    if name in ("TadpoleReward", "TadpoleVectorReward"):
+    if name in ("TadpoleReward", "TadpoleVectorReward", "TadpoleVideoReward"):
         import importlib
 
         return getattr(importlib.import_module("tadpole.gym"), name)

@@ -337,3 +337,103 @@ class TadpoleVectorReward(VectorWrapper):
         if len(shapes) > 1:
             raise ValueError(f"sub-env frames differ in size {sorted(shapes)}; pass size=")
         return np.stack(frames)
+
+
+Delivery = Literal["delayed", "episode_end"]
+
+
+class TadpoleVideoReward(gym.Wrapper):
+    """Video-TADPoLe rewards for one env: each frame streamed once to one session per episode.
+
+    Step t's text reward is the mean over the sliding windows of `n` frames that contain the
+    frame rendered after step t, so it is known only once the last such window was scored:
+    `n - 1` to `n + stride - 2` steps later, and at the episode's end for its last steps.
+
+    - `delivery="delayed"`: each step returns `weight *` the text rewards that became final
+      during it (summed), so an episode's return is the sum of its per-step text rewards;
+      `info["final_rewards"]` lists the `(step, reward)` pairs delivered at this step.
+    - `delivery="episode_end"`: every step returns 0 except the episode's last, which returns
+      `weight *` the whole text return.
+
+    Either way the episode's last step (terminated or truncated) ends the session and carries
+    `info["text_rewards"]`, the (T,) per-step array. `mode="add"` adds the env's own reward at
+    every step; it is always in `info["gt_reward"]`. The client must offer
+    `video_session(prompt, n, stride, **options)` (`RewardClient` does); the server needs
+    `tadpole serve --video-scorer ...`. Episode e is streamed with seed `frame_seed(seed, 0, e, 0)`.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        prompt: str,
+        client: Any,
+        *,
+        n: int,
+        stride: int,
+        mode: Mode = "replace",
+        weight: float = 1.0,
+        delivery: Delivery = "delayed",
+        camera: Camera | None = None,
+        size: Size | None = None,
+        seed: int = 0,
+        session_options: Mapping[str, Any] | None = None,
+    ):
+        super().__init__(env)
+        _require_rgb_array(env.render_mode)
+        self.settings = _Settings(prompt, client, mode, weight, size, seed, None)
+        if delivery not in ("delayed", "episode_end"):
+            raise ValueError(f"delivery must be 'delayed' or 'episode_end', got {delivery!r}")
+        if not hasattr(client, "video_session"):
+            raise TypeError("the client has no video_session(); use tadpole.client.RewardClient")
+        if camera is not None:
+            select_camera(env, camera)
+        self.n, self.stride, self.delivery = n, stride, delivery
+        self.session_options = dict(session_options or {})
+        self.episode = -1
+        self._session: Any = None
+
+    def _close_session(self) -> None:
+        if self._session is not None:
+            self._session.close()  # an unfinished episode's session is cancelled and freed
+            self._session = None
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and open the next episode's session."""
+        self._close_session()
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.episode += 1
+        client: Any = self.settings.client
+        self._session = client.video_session(
+            self.settings.prompt,
+            self.n,
+            self.stride,
+            seed=frame_seed(self.settings.seed, 0, self.episode, 0),
+            **self.session_options,
+        )
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step, render, stream the frame; the reward is what became final (see the class)."""
+        if self._session is None:
+            raise RuntimeError("call reset() before step()")
+        obs, gt_reward, terminated, truncated, info = self.env.step(action)
+        frame = prepare_frame(self.env.render(), self.settings.size)
+        finals = self._session.send(frame, wait=self.delivery == "delayed")
+        info = {**info, "gt_reward": float(gt_reward)}
+        if terminated or truncated:
+            finals += self._session.end()
+            info["text_rewards"] = self._session.rewards()
+            self._close_session()
+        if self.delivery == "delayed":
+            text = float(sum(r for _, r in finals))
+            info["final_rewards"] = finals
+        else:
+            done = "text_rewards" in info
+            text = float(info["text_rewards"].sum(dtype=np.float64)) if done else 0.0
+        return obs, self.settings.reward(float(gt_reward), text), terminated, truncated, info
+
+    def close(self) -> None:
+        self._close_session()
+        super().close()

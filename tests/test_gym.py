@@ -318,3 +318,43 @@ def test_vector_env_with_manual_resets(scored):
     for i in range(2):
         episode, step = (1, 0) if done[i] else (0, taken)
         assert info["reward_seed"][i] == frame_seed(1, i, episode, step)
+
+
+@pytest.mark.parametrize("delivery", ["delayed", "episode_end"])
+def test_video_wrapper_streams_each_frame_once_and_delivers_every_steps_reward(serve, delivery):
+    """Video mode: rewards arrive late (or at the end) but sum to the episode's text return,
+    which equals offline scoring of the same frames with the same seed (ScoreClip)."""
+    from tadpole.gym import TadpoleVideoReward
+    from tadpole.video_client import score_clip
+
+    server = serve(video_scorer="mock")
+    steps, n, stride = 9, 4, 2
+    with RewardClient(f"127.0.0.1:{server.port}") as client:
+        env = gym.wrappers.TimeLimit(pendulum(), max_episode_steps=steps)
+        env = TadpoleVideoReward(env, PROMPT, client, n=n, stride=stride, delivery=delivery)
+        env.reset(seed=3)
+        rewards, frames, info, delivered = [], [], {}, []
+        for t, a in enumerate(actions(steps, scale=0.05)):
+            _, reward, terminated, truncated, info = env.step(a)
+            rewards.append(reward)
+            for step, _ in info.get("final_rewards", []):
+                assert step <= t  # a reward is never delivered before its step
+                delivered.append(step)
+            frames.append(env.render())
+            if terminated or truncated:
+                break
+        assert truncated and len(rewards) == steps
+        per_step = info["text_rewards"]
+        clip = score_clip(
+            client.channel, np.stack(frames), PROMPT, n, stride, seed=frame_seed(0, 0, 0, 0)
+        )
+        np.testing.assert_allclose(per_step, clip.rewards, rtol=1e-6)
+        np.testing.assert_allclose(sum(rewards), per_step.sum(), rtol=1e-5)
+        if delivery == "episode_end":
+            assert rewards[:-1] == [0.0] * (steps - 1)
+        else:
+            assert sorted(delivered) == list(range(steps))  # each step's reward once
+            assert rewards[0] == 0.0 and any(
+                r != 0.0 for r in rewards[:-1]
+            )  # late, not at end only
+        env.close()
