@@ -88,7 +88,12 @@ _SCALARS: dict[str, type | tuple[type, ...]] = {
 
 
 def validate(ep: Episode) -> None:
-    """Raise EpisodeError unless the arrays have the schema's dtypes and consistent shapes."""
+    """Raise EpisodeError unless fields have the schema's types, dtypes, shapes and values."""
+    for name, typ in _SCALARS.items():
+        v = getattr(ep, name)
+        if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
+            got = type(v).__name__
+            raise EpisodeError(f"{name} must be {getattr(typ, '__name__', typ)}, got {got}")
     for name, (dtype, ndim) in _ARRAYS.items():
         a = getattr(ep, name)
         if not isinstance(a, np.ndarray) or a.dtype != _DTYPES[dtype] or a.ndim != ndim:
@@ -106,6 +111,9 @@ def validate(ep: Episode) -> None:
             raise EpisodeError(f"{name} must have {t} rows, got {getattr(ep, name).shape[0]}")
     if ep.episode < 0 or not ep.actor_id:
         raise EpisodeError("an episode needs a non-empty actor_id and a non-negative number")
+    for name in ("obs", "action", "reward", "text_reward", "gt_reward", "view_rewards"):
+        if not np.isfinite(getattr(ep, name)).all():
+            raise EpisodeError(f"{name} has non-finite values")
 
 
 def _pack_array(a: np.ndarray) -> dict[str, Any]:
@@ -134,6 +142,8 @@ def _unpack_array(name: str, doc: Any) -> np.ndarray:
     np_dtype = np.dtype(_DTYPES[dtype]).newbyteorder("<")
     if not isinstance(data, bytes) or len(data) != int(np.prod(shape)) * np_dtype.itemsize:
         raise EpisodeError(f"{name}: data length does not match shape {shape} of {dtype}")
+    if dtype == "bool" and data and np.frombuffer(data, np.uint8).max() > 1:
+        raise EpisodeError(f"{name}: bool bytes must be 0 or 1")
     return np.frombuffer(data, dtype=np_dtype).astype(_DTYPES[dtype]).reshape(shape)
 
 
