@@ -85,6 +85,9 @@ class LearnConfig:
         metadata={"help": "TD-MPC overrides as KEY=VALUE, e.g. seed_steps=1000 batch_size=256"},
     )
     device: str = field(default="cpu", metadata={"help": "torch device for model and planning"})
+    threads: int = field(
+        default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 suits a busy CPU)"}
+    )
     seed: int = field(default=0, metadata={"help": "seed of the model, replay and planner"})
     max_act_batch: int = field(
         default=64, metadata={"help": "states planned together in one MPPI call"}
@@ -195,6 +198,8 @@ class Learner:
         self.prompt = config.prompt or env.default_prompt
         env.close()
         self.cfg = config.tdmpc()
+        if config.threads:
+            torch.set_num_threads(config.threads)
         torch.manual_seed(config.seed)
         self.device = torch.device(config.device)
         self.agent = TDMPC(

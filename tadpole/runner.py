@@ -330,6 +330,8 @@ class Run:
                    str(c.eval_every), "--checkpoint-every", str(c.checkpoint_every))  # fmt: skip
         if self.plan.preset:
             argv += ["--preset", self.plan.preset]
+        if self.plan.device == "cpu":  # actors, servers and the learner share the cores
+            argv += ["--threads", "1"]
         if c.set:
             argv += ["--set", *c.set]
         if c.prompt:
@@ -351,8 +353,9 @@ class Run:
             argv += ["--render-size", str(p.render_size)]
         if c.episode_steps:
             argv += ["--max-steps", str(c.episode_steps)]
-        if c.action_repeat:
-            argv += ["--action-repeat", str(c.action_repeat)]
+        repeat = c.action_repeat or (8 if c.task.startswith("cartpole-") else None)
+        if repeat:  # TD-MPC's cartpole setting is 8; other tasks keep their own
+            argv += ["--action-repeat", str(repeat)]
         if c.prompt:
             argv += ["--prompt", c.prompt]
         return argv
