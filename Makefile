@@ -4,10 +4,11 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help setup demo test test-all lint format typecheck protos bench clean
+.PHONY: help setup run demo test test-all lint format typecheck protos bench clean
 
 help:
 	@echo "make setup      create .venv and install tadpole with every extra (CPU torch 2.13.0)"
+	@echo "make run        setup, then the default job: tadpole run (reward server, learner, actors)"
 	@echo "make demo       setup, build the tiny model, serve it over gRPC and score a frame"
 	@echo "make test       setup, then run the test suite (CPU, no weights, no network)"
 	@echo "make lint       ruff check + format check;  make typecheck: mypy"
@@ -22,6 +23,9 @@ $(STAMP): pyproject.toml setup.py
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+run: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/tadpole run $(ARGS)
 
 demo: $(STAMP)
 	$(BIN)/python scripts/demo.py
@@ -38,7 +42,7 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 typecheck: $(STAMP)
-	$(BIN)/mypy tadpole server
+	$(BIN)/mypy tadpole server actor learner toy
 
 protos: $(STAMP)
 	$(BIN)/python protos/build.py

@@ -39,6 +39,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=8, help="states planned together")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (unset: torch's)")
+    p.add_argument(
+        "--service-calls",
+        type=int,
+        default=4,
+        help="Act calls per actor through a real LearnerService (0: skip that part)",
+    )
     a = p.parse_args(argv)
 
     import numpy as np
@@ -119,7 +125,71 @@ def main(argv: list[str] | None = None) -> int:
         f"  per-action time, {batched} / plan_single: "
         f"{per_action[batched] / per_action['plan_single']:6.3f} (lower is better)"
     )
+    if a.service_calls:
+        act_service(a.preset, a.device, a.batch, a.service_calls, a.threads or 0)
     return 0
+
+
+def act_service(preset: str, device: str, actors: int, calls: int, threads: int) -> None:
+    """`Act` over gRPC on loopback: one actor alone, then `actors` actors at once (batched by
+    the learner's DynamicBatcher into shared MPPI calls). Latency per call and actions/s."""
+    import tempfile
+    import threading
+
+    import grpc
+    import numpy as np
+
+    from tadpole.learner.process import LearnConfig, LearnerServer
+    from tadpole.protos import learner_pb2, learner_pb2_grpc
+
+    with tempfile.TemporaryDirectory() as run_dir:
+        config = LearnConfig(
+            task="humanoid-stand", run_dir=run_dir, port=0, preset=preset, device=device,
+            set=["seed_steps=0"], train=False, tensorboard=False, threads=threads,
+            act_delay_ms=5.0,
+        )  # fmt: skip
+        server = LearnerServer(config)
+        port = server.start()
+        channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+        stub = learner_pb2_grpc.LearnerServiceStub(channel)
+        obs_dim = server.learner.obs_dim
+        state = np.zeros((1, obs_dim), "<f4").tobytes()
+
+        def actor(name: str, latencies: list[float]) -> None:
+            for i in range(calls):
+                request = learner_pb2.ActRequest(
+                    actor_id=name, states=state, shape=[1, obs_dim], env_ids=[0],
+                    first=[i == 0], explore=True,
+                )  # fmt: skip
+                started = time.perf_counter()
+                stub.Act(request, timeout=600)
+                latencies.append(time.perf_counter() - started)
+
+        actor("warm-up", [])
+        results = {}
+        for n in (1, actors):
+            latencies: list[float] = []
+            before = server.servicer.batcher.stats.batches
+            threads_ = [
+                threading.Thread(target=actor, args=(f"actor-{i}", latencies)) for i in range(n)
+            ]
+            started = time.perf_counter()
+            for t in threads_:
+                t.start()
+            for t in threads_:
+                t.join()
+            elapsed = time.perf_counter() - started
+            calls_made = server.servicer.batcher.stats.batches - before
+            results[n] = (n * calls / elapsed, statistics.median(latencies), n * calls / calls_made)
+        channel.close()
+        server.stop(0)
+    print(f"  Act over gRPC (humanoid-stand, preset {preset}, {calls} calls per actor):")
+    for n, (rate, latency, per_call) in results.items():
+        print(
+            f"    {n} actor(s): {rate:7.2f} actions/s, median latency {latency * 1e3:8.1f} ms, "
+            f"{per_call:4.1f} states per MPPI call"
+        )
+    print(f"    batching gain: {results[actors][0] / results[1][0]:.2f}x actions/s")
 
 
 if __name__ == "__main__":

@@ -120,7 +120,7 @@ class ModelSpec:
             if not isinstance(body, dict) or set(body) != {"text_encoder"}:
                 raise ValueError('expected {"text_encoder": {...}} and nothing else')
             text = body["text_encoder"]
-            kind = text["kind"]
+            kind = text.get("kind") if isinstance(text, dict) else None
             if kind == "clip" and set(text) == {"kind"}:
                 return cls()
             if kind == "sentence" and set(text) == {"kind", "name"}:
@@ -131,7 +131,7 @@ class ModelSpec:
                     )
                 return cls(text_encoder="sentence", sentence_encoder=text["name"])
             raise ValueError(f"text_encoder must be clip or sentence (with a name), got {text}")
-        except (ValueError, KeyError, TypeError) as e:
+        except ValueError as e:  # json.JSONDecodeError is one too
             raise ValueError(f"{file}: {e}") from None
 
 
@@ -158,12 +158,13 @@ class ClipTextEncoder:
     def __init__(self, path: Path, device: torch.device, dtype: torch.dtype):
         from transformers import CLIPTextModel, CLIPTokenizer
 
-        load = {"local_files_only": True}
         self.model = CLIPTextModel.from_pretrained(
-            path, subfolder="text_encoder", torch_dtype=dtype, **load
+            path, subfolder="text_encoder", torch_dtype=dtype, local_files_only=True
         )
         self.model.requires_grad_(False).eval().to(device)
-        self.tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer", **load)
+        self.tokenizer = CLIPTokenizer.from_pretrained(
+            path, subfolder="tokenizer", local_files_only=True
+        )
         self.device = device
 
     @torch.inference_mode()
@@ -265,23 +266,19 @@ class PixelUnshuffleLatents(ModelMixin, ConfigMixin):
         if sample_size % factor:
             raise ValueError(f"sample_size {sample_size} is not a multiple of factor {factor}")
         side = sample_size // factor
+        self.factor = factor
+        self.latent_channels = in_channels * factor**2  # 3 f^2
         self.background: torch.Tensor
-        self.register_buffer("background", torch.zeros(1, in_channels * factor**2, side, side))
-
-    @property
-    def latent_channels(self) -> int:
-        """Channels of a latent: 3 f^2."""
-        return int(self.config.in_channels) * int(self.config.factor) ** 2
+        self.register_buffer("background", torch.zeros(1, self.latent_channels, side, side))
 
     def encode(self, pixels: torch.Tensor) -> torch.Tensor:
         """(N, 3, R, R) -> (N, 3 f^2, R/f, R/f), background subtracted (unscaled)."""
-        z = F.pixel_unshuffle(pixels, int(self.config.factor))
+        z = F.pixel_unshuffle(pixels, self.factor)
         return z - self.background.to(z.dtype)
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         """The inverse of encode: (N, 3 f^2, h, w) -> (N, 3, h f, w f)."""
-        x = latents + self.background.to(latents.dtype)
-        return F.pixel_shuffle(x, int(self.config.factor))
+        return F.pixel_shuffle(latents + self.background.to(latents.dtype), self.factor)
 
 
 def _load_vae(path: Path, dtype: torch.dtype) -> Any:
@@ -408,7 +405,7 @@ class DiffusionScorer:
         self.embed = TextEmbeddings(text_encoder, prompt_cache)
         self.uncond_prompt = uncond_prompt
         if self.pixel_latents:
-            self.vae_scale = int(vae.config.factor)
+            self.vae_scale = vae.factor
             latent_channels = vae.latent_channels
         else:
             self.vae_scale = 2 ** (len(vae.config.block_out_channels) - 1)

@@ -275,6 +275,9 @@ class Info(BaseModel):
     noise_samples: int
     limits: InfoLimits
     variant: str = Field(description="Default reward variant: paper | rec | contrastive.")
+    negative_prompt: str = Field(
+        default="", description="Default negative prompt of the contrastive variant ('': none)."
+    )
 
 
 # --- decoding ------------------------------------------------------------------------------

@@ -49,6 +49,8 @@ class Defaults:
     w_rec: float = W_REC
     noise_samples: int = 1
     variant: RewardVariant = DEFAULT_VARIANT
+    negative_prompt: str | None = None
+    """For contrastive requests that send none."""
 
 
 def _check_weight(name: str, value: float | None, default: float) -> float:
@@ -77,6 +79,7 @@ def _check_variant(
     if chosen not in VARIANTS:
         raise InvalidRequest(f"variant must be one of {', '.join(VARIANTS)}; got {chosen!r}")
     if chosen == "contrastive":
+        negative_prompt = negative_prompt or defaults.negative_prompt
         if not negative_prompt:
             raise InvalidRequest("the contrastive variant needs a negative_prompt")
         return chosen, _check_prompt("negative_prompt", negative_prompt, limits)

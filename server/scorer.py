@@ -58,11 +58,11 @@ class ScoreJob:
             raise ValueError(
                 f"unknown reward variant {self.variant!r}; expected one of {', '.join(VARIANTS)}"
             )
-        if self.contrastive != bool(self.negative_prompt):
+        if self.contrastive and not self.negative_prompt:
+            raise ValueError("the contrastive variant needs a negative_prompt")
+        if not self.contrastive and self.negative_prompt:
             raise ValueError(
-                "the contrastive variant needs a negative_prompt"
-                if self.contrastive
-                else f"negative_prompt is only used by the contrastive variant, not {self.variant!r}"
+                f"negative_prompt is only used by the contrastive variant, not {self.variant!r}"
             )
 
     @property

@@ -107,8 +107,12 @@ class ServeConfig(VideoServeConfig):
         metadata={
             "help": "default reward variant: paper (the paper's weighted sum), rec "
             "(symlog(w_rec*rec)), contrastive (symlog(w_rec*(rec-rec_negative)); requests "
-            "must then send a negative_prompt)"
+            "must then send a negative_prompt, or the server has --negative-prompt)"
         },
+    )
+    negative_prompt: str | None = field(
+        default=None,
+        metadata={"help": "default negative prompt for contrastive requests that send none"},
     )
     max_request_frames: int = field(default=256, metadata={"help": "frames per request"})
     max_frame_side: int = field(default=2048, metadata={"help": "pixels per frame side"})
@@ -142,6 +146,7 @@ class ServeConfig(VideoServeConfig):
             w_rec=self.w_rec,
             noise_samples=self.noise_samples,
             variant=self.variant,
+            negative_prompt=self.negative_prompt,
         )
 
     @property
@@ -216,6 +221,7 @@ class ScoringCore:
             noise_range=reward_pb2.NoiseRange(low=c.noise_range[0], high=c.noise_range[1]),
             noise_samples=c.noise_samples,
             variant=c.variant,
+            negative_prompt=c.negative_prompt or "",
             limits=reward_pb2.Limits(
                 max_batch=c.max_batch,
                 max_request_frames=c.max_request_frames,

@@ -39,6 +39,8 @@ from tadpole.config import add_arguments, from_args
 TOY_MODEL = Path(__file__).resolve().parent.parent / "models" / "toy-cartpole"
 """The toy text-to-image model the project trains and ships (see `tadpole train-toy-model`)."""
 SD_IMAGE_MODEL = "stabilityai/stable-diffusion-2-1-base"
+TOY_PROMPT, TOY_NEGATIVE_PROMPT = "a pole pointing up", "a pole hanging down"
+"""The toy model's default task in words, scored contrastively (rec(prompt) - rec(negative))."""
 MAX_RESTARTS = 3
 """Unexpected exits of one process that the run survives by restarting it."""
 
@@ -51,7 +53,7 @@ class RunConfig:
     prompt: str | None = field(
         default=None, metadata={"help": "text prompt (unset: the scorer's or task's default)"}
     )
-    steps: int = field(default=3000, metadata={"help": "environment steps to train for"})
+    steps: int = field(default=2000, metadata={"help": "environment (agent) steps to train for"})
     scorer: Literal["auto", "mock", "diffusion"] = field(
         default="auto",
         metadata={
@@ -125,8 +127,10 @@ class Plan:
     preset: str
     render_size: int | None
     render_quality: str
+    prompt: str | None = None  # None: the task's default prompt
+    variant: str | None = None  # None: the server's default (the paper's formula)
+    negative_prompt: str | None = None
     incarnation: int = 0  # bumped on every resume: actor ids stay unique across restarts
-    first_episode: dict[str, int] = field(default_factory=dict)
 
 
 def _has_cuda() -> bool:
@@ -187,6 +191,10 @@ def make_plan(config: RunConfig) -> Plan:
     scorer, model, why = choose_scorer(config, cuda)
     device = config.device if config.device != "auto" else ("cuda" if cuda else "cpu")
     preset = config.preset or ("cpu-small" if device == "cpu" else "")
+    prompt, variant, negative = config.prompt, config.variant, config.negative_prompt
+    if model == str(TOY_MODEL) and variant is None:  # what the toy model is good at (issue 8)
+        prompt = prompt or TOY_PROMPT
+        variant, negative = "contrastive", negative or TOY_NEGATIVE_PROMPT
     return Plan(
         config=dataclasses.asdict(config),
         scorer=scorer,
@@ -196,7 +204,15 @@ def make_plan(config: RunConfig) -> Plan:
         preset=preset,
         render_size=config.render_size or (64 if device == "cpu" else None),
         render_quality=config.render_quality or ("fast" if device == "cpu" else "paper"),
+        prompt=prompt,
+        variant=variant,
+        negative_prompt=negative,
     )
+
+
+def default_action_repeat(task: str) -> int | None:
+    """TD-MPC's cartpole setting is 8; other tasks keep their own (None)."""
+    return 8 if task.startswith("cartpole-") else None
 
 
 # --- processes -----------------------------------------------------------------------------
@@ -318,8 +334,10 @@ class Run:
                    "--scorer", p.scorer, "--device", p.device)  # fmt: skip
         if p.model:
             argv += ["--model", p.model]
-        if self.cfg.variant:
-            argv += ["--variant", self.cfg.variant]
+        if p.variant:
+            argv += ["--variant", p.variant]
+        if p.negative_prompt:
+            argv += ["--negative-prompt", p.negative_prompt]
         return argv
 
     def learner_argv(self) -> list[str]:
@@ -334,8 +352,8 @@ class Run:
             argv += ["--threads", "1"]
         if c.set:
             argv += ["--set", *c.set]
-        if c.prompt:
-            argv += ["--prompt", c.prompt]
+        if self.plan.prompt:
+            argv += ["--prompt", self.plan.prompt]
         return argv
 
     def actor_id(self, i: int) -> str:
@@ -353,11 +371,11 @@ class Run:
             argv += ["--render-size", str(p.render_size)]
         if c.episode_steps:
             argv += ["--max-steps", str(c.episode_steps)]
-        repeat = c.action_repeat or (8 if c.task.startswith("cartpole-") else None)
-        if repeat:  # TD-MPC's cartpole setting is 8; other tasks keep their own
+        repeat = c.action_repeat or default_action_repeat(c.task)
+        if repeat:
             argv += ["--action-repeat", str(repeat)]
-        if c.prompt:
-            argv += ["--prompt", c.prompt]
+        if p.prompt:
+            argv += ["--prompt", p.prompt]
         return argv
 
     def start(self) -> None:
@@ -538,6 +556,13 @@ def execute(plan: Plan, run_dir: Path) -> int:
     what = plan.scorer + (f" ({plan.model})" if plan.model else "")
     print(f"tadpole run: {cfg.task} for {cfg.steps} env steps; run folder {run_dir}", flush=True)
     print(f"tadpole run: scorer {what}: {plan.why}", flush=True)
+    if plan.prompt or plan.variant:
+        reward = f"prompt {plan.prompt or 'the task default'!r}"
+        if plan.variant:
+            reward += f", {plan.variant} reward"
+        if plan.negative_prompt:
+            reward += f" against {plan.negative_prompt!r}"
+        print(f"tadpole run: {reward}", flush=True)
     if plan.preset == "cpu-small":
         print(
             "tadpole run: TD-MPC preset cpu-small (a small CPU preset, not the paper's)", flush=True

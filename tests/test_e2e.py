@@ -74,10 +74,17 @@ def check_rewards_are_the_servers(ep) -> None:
     """Replay the episode in MuJoCo, re-render it, and score it: the stored rewards match."""
     from tadpole.actor.envs import make_env
     from tadpole.actor.process import reward_seed
+    from tadpole.runner import default_action_repeat
     from tadpole.server.mock import MockScorer
     from tadpole.server.scorer import ScoreJob
 
-    env = make_env(TASK, seed=ep.seed, render_size=64, render_quality="fast")
+    env = make_env(
+        TASK,
+        seed=ep.seed,
+        render_size=64,
+        render_quality="fast",
+        action_repeat=default_action_repeat(TASK),
+    )
     env.reset(seed=ep.seed)
     frames = []
     for action in ep.action:
