@@ -161,7 +161,7 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
             str(TOY_MODEL) if config.task.startswith("cartpole") else SD_IMAGE_MODEL
         )
         return "diffusion", model, "asked for (--scorer diffusion / --model)"
-    if config.task.startswith("cartpole") and (TOY_MODEL / "model_index.json").exists():
+    if config.task.startswith("cartpole") and (TOY_MODEL / "unet" / "config.json").exists():
         return (
             "diffusion",
             str(TOY_MODEL),
@@ -507,7 +507,19 @@ def plot(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    seed_steps, heading = 0, ""
+    if (run_dir / "learner.json").exists():
+        doc = json.loads((run_dir / "learner.json").read_text())
+        seed_steps = int(doc["tdmpc"]["seed_steps"])
+        heading = f"{doc['learn']['task']}: {doc['prompt']!r}"
+    if (run_dir / "run.json").exists():
+        plan = json.loads((run_dir / "run.json").read_text())
+        heading += f" | {plan['scorer']} scorer" + (
+            f", {plan['variant']} vs {plan['negative_prompt']!r}"
+            if plan.get("negative_prompt")
+            else ""
+        )
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     for ax, key, title in (
         (axes[0], "text_return", "text reward per episode"),
         (axes[1], "gt_return", "ground-truth return per episode"),
@@ -517,36 +529,60 @@ def plot(run_dir: Path) -> Path | None:
             if sel:
                 ax.plot([int(float(r["env_steps"])) for r in sel], [float(r[key]) for r in sel],
                         style, ms=3 if kind == "train" else 6, label=kind)  # fmt: skip
+        if seed_steps:
+            ax.axvline(seed_steps, color="grey", ls="--", lw=1, label="end of random seeding")
         ax.set_title(title)
         ax.set_xlabel("env steps received by the learner")
-        ax.legend()
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if heading:
+        fig.suptitle(heading, fontsize=10)
     out = run_dir / "plot.png"
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
 
 
-def _progress(run: Run, total: int, start_steps: int):
-    from tqdm import tqdm
+class _Progress:
+    """A live bar on a terminal; in a log file, one plain line every 15 s.
 
-    bar = tqdm(total=total, initial=min(start_steps, total), unit="step", dynamic_ncols=True,
-               disable=not run.cfg.progress)  # fmt: skip
-    views = 1
-    t0, s0 = time.monotonic(), start_steps
+    Rates are over the last 30 s. Each env step scores one frame (one camera view).
+    """
 
-    def update(steps: int) -> None:
-        rows = [r for r in read_metrics(run.run_dir) if r["kind"] == "train"]
-        rate = (steps - s0) / max(time.monotonic() - t0, 1e-6)
+    def __init__(self, run: Run, total: int, start_steps: int):
+        self.run, self.total = run, total
+        self.tty = sys.stderr.isatty()
+        self.samples: list[tuple[float, int]] = [(time.monotonic(), start_steps)]
+        self.last_line = 0.0
+        self.bar = None
+        if run.cfg.progress and self.tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=min(start_steps, total), unit="step",
+                            dynamic_ncols=True)  # fmt: skip
+
+    def update(self, steps: int) -> None:
+        now = time.monotonic()
+        self.samples = [(t, n) for t, n in self.samples if now - t < 30.0] + [(now, steps)]
+        (t0, s0), (t1, s1) = self.samples[0], self.samples[-1]
+        rate = (s1 - s0) / max(t1 - t0, 1e-6)
+        rows = [r for r in read_metrics(self.run.run_dir) if r["kind"] == "train"]
         text, gt = _mean(rows, "text_return"), _mean(rows, "gt_return")
-        bar.set_postfix_str(
-            f"episodes {len(rows)} | frames/s {rate * views:.0f} | "
-            f"text reward {text:.2f} | gt return {gt:.1f}",
-            refresh=False,
+        status = (
+            f"episodes {len(rows)} | env steps/s {rate:.0f} | frames scored/s {rate:.0f} | "
+            f"text reward {text:.2f} | gt return {gt:.1f}"
         )
-        bar.n = min(steps, total)
-        bar.refresh()
+        if self.bar is not None:
+            self.bar.set_postfix_str(status, refresh=False)
+            self.bar.n = min(steps, self.total)
+            self.bar.refresh()
+        elif self.run.cfg.progress and now - self.last_line >= 15.0:
+            self.last_line = now
+            print(f"tadpole run: {steps}/{self.total} env steps | {status}", flush=True)
 
-    return bar, update
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def execute(plan: Plan, run_dir: Path) -> int:
@@ -574,12 +610,12 @@ def execute(plan: Plan, run_dir: Path) -> int:
     try:
         run.start()
         steps = run.learner_steps()
-        bar, update = _progress(run, cfg.steps, steps)
+        progress = _Progress(run, cfg.steps, steps)
         while steps < cfg.steps and not stop.wait(1.0):
             run.check()
             steps = run.learner_steps()
-            update(steps)
-        bar.close()
+            progress.update(steps)
+        progress.close()
         if not stop.is_set():
             print("tadpole run: training steps done; one evaluation episode", flush=True)
             for actor in run.actors:  # stop training first so evaluation sees the final model
