@@ -373,9 +373,10 @@ class Learner:
             shape = next(p for p in prev if p is not None).shape
             usable = [p is not None and p.shape == shape for p in prev]
             zeros = torch.zeros(shape, device=self.device)
-            prev_mean = torch.stack(
-                [p if ok else zeros for p, ok in zip(prev, usable, strict=True)]
-            )
+            rows = [
+                p if p is not None and ok else zeros for p, ok in zip(prev, usable, strict=True)
+            ]
+            prev_mean = torch.stack(rows)
             has_prev = torch.tensor(usable, dtype=torch.bool)
         with self._lock, torch.no_grad():
             actions, mean = self.agent.plan(
