@@ -159,3 +159,32 @@ def test_killed_reward_server_and_learner_are_restarted_and_nothing_is_lost(tmp_
     assert sum(ep.steps for ep in episodes if not ep.eval) >= 480
     resumed = (run_dir / "logs" / "learner.log").read_text()
     assert resumed.count("tadpole learn: cartpole-swingup on") == 2
+
+
+def test_ctrl_c_stops_everything_cleanly_and_resume_finishes_the_run(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = start(run_dir, steps=2000)
+    try:
+        wait_for(lambda: logged_steps(run_dir) >= 80, 300, "the first episodes")
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out
+    assert "interrupted; stopping cleanly" in out
+    for pid_file in (run_dir / "logs").glob("*.pid"):  # nothing orphaned
+        with pytest.raises(ProcessLookupError):
+            os.kill(int(pid_file.read_text()), 0)
+    assert (run_dir / "checkpoint" / "learner.json").exists()
+    before = check_exactly_once(run_dir)
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    resumed = subprocess.run(
+        [sys.executable, "-m", "tadpole", "run", "--resume", str(run_dir), "--steps", "240"],
+        capture_output=True, text=True, timeout=400, env=env,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    after = check_exactly_once(run_dir)
+    assert len(after) > len(before)
+    assert {ep.actor_id for ep in after} >= {"actor-0.r1", "actor-1.r1"}  # new ids on resume
+    assert sum(ep.steps for ep in after if not ep.eval) >= 240
