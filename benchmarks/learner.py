@@ -145,7 +145,7 @@ def act_service(preset: str, device: str, actors: int, calls: int, threads: int)
     with tempfile.TemporaryDirectory() as run_dir:
         config = LearnConfig(
             task="humanoid-stand", run_dir=run_dir, port=0, preset=preset, device=device,
-            set=["seed_steps=0"], train=False, tensorboard=False, threads=threads,
+            set=["seed_steps=1"], train=False, tensorboard=False, threads=threads,
             act_delay_ms=5.0,
         )  # fmt: skip
         server = LearnerServer(config)
@@ -165,6 +165,7 @@ def act_service(preset: str, device: str, actors: int, calls: int, threads: int)
                 stub.Act(request, timeout=600)
                 latencies.append(time.perf_counter() - started)
 
+        server.learner.env_steps = PLAN_STEP  # past seeding and every schedule (full horizon)
         actor("warm-up", [])
         results = {}
         for n in (1, actors):
