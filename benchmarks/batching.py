@@ -14,7 +14,13 @@ from tadpole.benchmarks.common import closed_loop, served
 
 
 def measure(
-    max_batch: int, clients: int, latency_ms: float, seconds: float, size: int, delay_ms: float
+    max_batch: int,
+    clients: int,
+    latency_ms: float,
+    seconds: float,
+    size: int,
+    delay_ms: float,
+    single_thread: bool = True,
 ) -> float:
     """Frames/s for `clients` closed-loop clients against one server."""
     from tadpole.client import RewardClient
@@ -30,7 +36,9 @@ def measure(
         "--max-delay-ms",
         str(delay_ms),
     ]
-    with served(*args) as address:
+    # One torch thread in the server: the mock's tiny tensors gain nothing from more, and
+    # spinning intra-op threads steal the 2 cores from the clients' gRPC calls.
+    with served(*args, env={"OMP_NUM_THREADS": "1"} if single_thread else None) as address:
         pool = [RewardClient(address) for _ in range(clients)]
         try:
             for c in pool:  # connect and warm every channel
@@ -55,17 +63,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=64, help="frame side in pixels")
     p.add_argument("--max-batch", type=int, default=32)
     p.add_argument("--max-delay-ms", type=float, default=5.0)
+    p.add_argument(
+        "--server-threads",
+        choices=["one", "default"],
+        default="one",
+        help="torch threads in the server: one (OMP_NUM_THREADS=1) or torch's default",
+    )
     a = p.parse_args(argv)
-    unbatched = measure(1, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms)
-    batched = measure(a.max_batch, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms)
+    one = a.server_threads == "one"
+    unbatched = measure(1, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms, one)
+    batched = measure(a.max_batch, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms, one)
     print(
         f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
-        f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms"
+        f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms, server torch threads: "
+        f"{a.server_threads}"
     )
     print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
     print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
     print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")
-    ceiling = measure(a.max_batch, a.clients, 0.0, a.seconds, a.size, a.max_delay_ms)
+    ceiling = measure(a.max_batch, a.clients, 0.0, a.seconds, a.size, a.max_delay_ms, one)
     print(f"  call ceiling (same load, 0 ms model): {ceiling:8.1f} frames/s; the gain can't pass")
     print(f"  ceiling / unbatched = {ceiling / unbatched:.1f}x on this machine")
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -13,8 +14,13 @@ from pathlib import Path
 
 
 @contextmanager
-def served(*args: str, ready_timeout: float = 120.0) -> Iterator[str]:
-    """Run `tadpole serve --port 0 ARGS` in a subprocess; yield its address once SERVING."""
+def served(
+    *args: str, ready_timeout: float = 120.0, env: dict[str, str] | None = None
+) -> Iterator[str]:
+    """Run `tadpole serve --port 0 ARGS` in a subprocess; yield its address once SERVING.
+
+    `env` adds to the environment (e.g. OMP_NUM_THREADS=1, so the mock scorer's torch
+    threads do not spin against the clients on a small CPU)."""
     from tadpole.client import RewardClient
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -34,6 +40,7 @@ def served(*args: str, ready_timeout: float = 120.0) -> Iterator[str]:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
+            env={**os.environ, **(env or {})},
         )
         try:
             until = time.monotonic() + ready_timeout

@@ -514,11 +514,11 @@ def plot(run_dir: Path) -> Path | None:
         heading = f"{doc['learn']['task']}: {doc['prompt']!r}"
     if (run_dir / "run.json").exists():
         plan = json.loads((run_dir / "run.json").read_text())
-        heading += f" | {plan['scorer']} scorer" + (
-            f", {plan['variant']} vs {plan['negative_prompt']!r}"
-            if plan.get("negative_prompt")
-            else ""
-        )
+        heading += f" | {plan['scorer']} scorer"
+        if plan.get("variant"):
+            heading += f", {plan['variant']} reward"
+        if plan.get("negative_prompt"):
+            heading += f" vs {plan['negative_prompt']!r}"
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     for ax, key, title in (
         (axes[0], "text_return", "text reward per episode"),
