@@ -21,6 +21,7 @@ def measure(
     size: int,
     delay_ms: float,
     single_thread: bool = True,
+    settle_ms: float | None = None,
 ) -> float:
     """Frames/s for `clients` closed-loop clients against one server."""
     from tadpole.client import RewardClient
@@ -35,6 +36,7 @@ def measure(
         str(max_batch),
         "--max-delay-ms",
         str(delay_ms),
+        *(["--settle-ms", str(settle_ms)] if settle_ms is not None else []),
     ]
     # One torch thread in the server: the mock's tiny tensors gain nothing from more, and
     # spinning intra-op threads steal the 2 cores from the clients' gRPC calls.

@@ -69,6 +69,7 @@ class DynamicBatcher(Generic[T, R]):
         max_delay_s: float,
         max_queue: int,
         idle_s: float | None = None,
+        settle_s: float | None = None,
         name: str = "batcher",
         on_batch: Callable[[int, int, float], None] | None = None,
     ):
@@ -79,6 +80,8 @@ class DynamicBatcher(Generic[T, R]):
         self.max_delay_s = max_delay_s
         self.max_queue = max_queue
         self.idle_s = idle_s
+        self.settle_s = settle_s
+        self._last_done = 0.0
         self.on_batch = on_batch
         self.stats = BatcherStats()
         self._queue: deque[_Pending[T, R]] = deque()
@@ -130,6 +133,8 @@ class DynamicBatcher(Generic[T, R]):
             first = self._queue.popleft()
             batch, units = [first], first.size
             until = first.queued_at + self.max_delay_s
+            if self.settle_s is not None:  # let the callers just answered send again
+                until = max(until, self._last_done + self.settle_s)
             # Idle time counts from the later of the last arrival and the start of gathering.
             last_arrival = max(
                 self._queue[-1].queued_at if self._queue else 0.0, first.queued_at, time.monotonic()
@@ -199,3 +204,4 @@ class DynamicBatcher(Generic[T, R]):
             live = self._live(batch)
             if live:
                 self._compute(live)
+                self._last_done = time.monotonic()

@@ -84,6 +84,13 @@ class ServeConfig(VideoServeConfig):
             "help": "also close a batch once no request arrived for this long (off if unset)"
         },
     )
+    settle_ms: float | None = field(
+        default=3.0,
+        metadata={
+            "help": "after a model call, keep the next batch open at least this long, so the "
+            "clients just answered can join it (unset: off)"
+        },
+    )
     max_queue: int = field(
         default=1024, metadata={"help": "queued requests before RESOURCE_EXHAUSTED"}
     )
@@ -183,6 +190,7 @@ class ScoringCore:
             max_delay_s=config.max_delay_ms / 1000.0,
             max_queue=config.max_queue,
             idle_s=None if config.idle_ms is None else config.idle_ms / 1000.0,
+            settle_s=None if config.settle_ms is None else config.settle_ms / 1000.0,
             name="tadpole-batcher",
             on_batch=on_batch,
         )

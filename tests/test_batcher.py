@@ -139,3 +139,22 @@ def test_close_fails_what_is_queued():
         queued.result(5)
     with pytest.raises(BatcherClosed):
         b.submit("late")
+
+
+@pytest.mark.parametrize("settle_s", [None, 0.2])
+def test_settle_keeps_the_next_batch_open_for_callers_just_answered(settle_s):
+    """Closed-loop callers answered by one model call resubmit a little later; with a settle
+    window they land in one batch instead of one batch each (max delay 0 closes at once)."""
+    fn = Recorder()
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.0, max_queue=100, settle_s=settle_s)
+    assert b.submit("first").result(5) == "done:first"
+    futures = []
+    for i in range(3):  # the answered callers come back 20 ms apart
+        futures.append(b.submit(i))
+        time.sleep(0.02)
+    assert [f.result(5) for f in futures] == ["done:0", "done:1", "done:2"]
+    if settle_s is None:
+        assert fn.batches[1:] == [[0], [1], [2]]
+    else:
+        assert fn.batches[1:] == [[0, 1, 2]]
+    b.close()
