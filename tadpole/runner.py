@@ -239,8 +239,10 @@ class Child:
         self.proc: subprocess.Popen[bytes] | None = None
         self.restarts = 0
         self.bound_port = 0
+        self.terminated = False
 
     def start(self) -> None:
+        self.terminated = False
         if self.port_file is not None:
             self.port_file.unlink(missing_ok=True)
         log = open(self.log_path, "ab")  # noqa: SIM115 - the child holds it
@@ -280,11 +282,17 @@ class Child:
         if code is not None:
             raise ChildFailed(self, code)
 
+    def terminate(self) -> None:
+        """SIGTERM, once: a second one tells our processes to quit at once, unflushed."""
+        if self.proc is not None and self.proc.poll() is None and not self.terminated:
+            self.terminated = True
+            self.proc.send_signal(signal.SIGTERM)
+
     def stop(self, timeout_s: float = 30.0) -> int | None:
-        """SIGTERM, wait, then SIGKILL. Returns the exit code."""
+        """SIGTERM (unless sent already), wait, then SIGKILL. Returns the exit code."""
         if self.proc is None or self.proc.poll() is not None:
             return None if self.proc is None else self.proc.returncode
-        self.proc.send_signal(signal.SIGTERM)
+        self.terminate()
         try:
             return self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
@@ -474,8 +482,7 @@ class Run:
         codes: dict[str, int | None] = {}
         for group in (self.actors, [self.learner] if self.learner else [], self.servers):
             for child in group:
-                if child.proc is not None and child.proc.poll() is None:
-                    child.proc.send_signal(signal.SIGTERM)
+                child.terminate()
             for child in group:
                 codes[child.name] = child.stop(60.0)
         return codes
