@@ -201,16 +201,19 @@ def chunk_frames(frame_bytes: int, max_message_bytes: int, limits: reward_pb2.Li
 
 
 class _ClientBase:
-    """What the sync and async clients share: target, credentials, metadata, request plans."""
+    """What the sync and async clients share: target, credentials, metadata, channel, stub,
+    request plans. `_grpc` is the module whose channels a client uses (grpc or grpc.aio)."""
+
+    _grpc: Any = grpc
 
     def __init__(
         self,
         addresses: str | Sequence[str],
         *,
-        token: str | None,
-        tls: Tls,
-        timeout_s: float,
-        max_message_bytes: int,
+        token: str | None = None,
+        tls: Tls = False,
+        timeout_s: float = 30.0,
+        max_message_bytes: int = 64 * 1024 * 1024,
     ):
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
@@ -221,6 +224,11 @@ class _ClientBase:
         self._credentials = channel_credentials(tls)
         self._metadata = auth_metadata(token)
         self._limits: reward_pb2.Limits | None = None
+        if self._credentials is None:
+            self.channel = self._grpc.insecure_channel(self.target, options=self._options)
+        else:
+            self.channel = self._grpc.secure_channel(self.target, self._credentials, self._options)
+        self.stub = reward_pb2_grpc.RewardServiceStub(self.channel)
 
     def _timeout(self, timeout_s: float | None) -> float:
         return self.timeout_s if timeout_s is None else timeout_s
@@ -249,29 +257,14 @@ class _ClientBase:
 
 
 class RewardClient(_ClientBase):
-    """Synchronous client for `tadpole.v1.RewardService`."""
+    """Synchronous client for `tadpole.v1.RewardService`.
 
-    def __init__(
-        self,
-        addresses: str | Sequence[str],
-        *,
-        token: str | None = None,
-        tls: Tls = False,
-        timeout_s: float = 30.0,
-        max_message_bytes: int = 64 * 1024 * 1024,
-    ):
-        super().__init__(
-            addresses,
-            token=token,
-            tls=tls,
-            timeout_s=timeout_s,
-            max_message_bytes=max_message_bytes,
-        )
-        if self._credentials is None:
-            self.channel = grpc.insecure_channel(self.target, options=self._options)
-        else:
-            self.channel = grpc.secure_channel(self.target, self._credentials, self._options)
-        self.stub = reward_pb2_grpc.RewardServiceStub(self.channel)
+    `RewardClient(addresses, *, token=None, tls=False, timeout_s=30.0,
+    max_message_bytes=64 MiB)`: one address, a comma list or a list (round-robin), or a
+    gRPC target such as `dns:///reward:50051`.
+    """
+
+    _grpc = grpc
 
     def info(self, timeout_s: float | None = None) -> reward_pb2.Info:
         """The server's models, defaults, limits and version."""
@@ -361,27 +354,7 @@ class AsyncRewardClient(_ClientBase):
     Create it inside the running event loop (grpc.aio binds its channel to that loop).
     """
 
-    def __init__(
-        self,
-        addresses: str | Sequence[str],
-        *,
-        token: str | None = None,
-        tls: Tls = False,
-        timeout_s: float = 30.0,
-        max_message_bytes: int = 64 * 1024 * 1024,
-    ):
-        super().__init__(
-            addresses,
-            token=token,
-            tls=tls,
-            timeout_s=timeout_s,
-            max_message_bytes=max_message_bytes,
-        )
-        if self._credentials is None:
-            self.channel = aio.insecure_channel(self.target, options=self._options)
-        else:
-            self.channel = aio.secure_channel(self.target, self._credentials, self._options)
-        self.stub = reward_pb2_grpc.RewardServiceStub(self.channel)
+    _grpc = aio
 
     async def info(self, timeout_s: float | None = None) -> reward_pb2.Info:
         """The server's models, defaults, limits and version."""
