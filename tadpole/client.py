@@ -88,9 +88,12 @@ class RewardResult:
 
 
 def channel_target(addresses: str | Sequence[str]) -> str:
-    """One gRPC target for one address, a DNS name, or a list of IP:port addresses."""
+    """One gRPC target for one address, a DNS name, or a list (or comma list) of IP:port
+    addresses. A target with a scheme (`dns:///...`, `ipv4:...`) is used as it is."""
     if isinstance(addresses, str):
-        return addresses
+        if "," not in addresses or addresses.split(":", 1)[0] in ("dns", "ipv4", "ipv6", "unix"):
+            return addresses
+        addresses = [a.strip() for a in addresses.split(",") if a.strip()]
     addresses = list(addresses)
     if len(addresses) == 1:
         return addresses[0]

@@ -144,6 +144,8 @@ def test_channel_target_forms():
     assert channel_target(["127.0.0.1:1"]) == "127.0.0.1:1"
     assert channel_target(["127.0.0.1:1", "localhost:2"]) == "ipv4:127.0.0.1:1,127.0.0.1:2"
     assert channel_target(["[::1]:1", "[::1]:2"]) == "ipv6:[::1]:1,[::1]:2"
+    assert channel_target("127.0.0.1:1, 127.0.0.1:2") == "ipv4:127.0.0.1:1,127.0.0.1:2"
+    assert channel_target("ipv4:127.0.0.1:1,127.0.0.1:2") == "ipv4:127.0.0.1:1,127.0.0.1:2"
     with pytest.raises(ValueError, match="one DNS name"):
         channel_target(["a.example:1", "b.example:1"])
 
