@@ -135,7 +135,14 @@ def _score(args: argparse.Namespace) -> int:
             try:
                 client.wait_ready(args.timeout)
                 results = [
-                    client.score(im, args.prompt, [s], noise_samples=args.noise_samples)
+                    client.score(
+                        im,
+                        args.prompt,
+                        [s],
+                        noise_samples=args.noise_samples,
+                        variant=args.variant or "",
+                        negative_prompt=args.negative_prompt or "",
+                    )
                     for im, s in zip(images, seeds, strict=True)
                 ]
             except TimeoutError as e:
@@ -158,15 +165,21 @@ def _score(args: argparse.Namespace) -> int:
         except ModelNotFoundError as e:
             print(f"tadpole score: {e}", file=sys.stderr)
             return 2
-        jobs = [
-            ScoreJob(
-                im[None],
-                args.prompt,
-                np.array([s], np.uint64),
-                noise_samples=max(1, args.noise_samples),
-            )
-            for im, s in zip(images, seeds, strict=True)
-        ]
+        try:
+            jobs = [
+                ScoreJob(
+                    im[None],
+                    args.prompt,
+                    np.array([s], np.uint64),
+                    noise_samples=max(1, args.noise_samples),
+                    variant=args.variant or "paper",
+                    negative_prompt=args.negative_prompt,
+                )
+                for im, s in zip(images, seeds, strict=True)
+            ]
+        except ValueError as e:  # e.g. contrastive without a negative prompt
+            print(f"tadpole score: {e}", file=sys.stderr)
+            return 2
         terms = scorer.score(jobs)
         rows = [(t.reward[0], t.align[0], t.rec[0]) for t in terms]
     for path, (reward, align, rec) in zip(args.images, rows, strict=True):
@@ -264,6 +277,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="noise draws averaged per frame (0: server default)",
     )
+    p.add_argument(
+        "--variant",
+        choices=["paper", "rec", "contrastive"],
+        help="reward variant (default: the server's; in-process: paper)",
+    )
+    p.add_argument("--negative-prompt", help="the contrastive variant's negative prompt")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
     p.add_argument("--token", help="bearer token for --server (default: $TADPOLE_TOKEN)")
     p.add_argument("--tls-ca", help="connect to --server over TLS, verified against this CA file")

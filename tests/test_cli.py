@@ -97,3 +97,21 @@ def test_serve_with_a_missing_model_exits_with_a_clear_error(tmp_path):
 def test_score_needs_exactly_one_backend(images):
     out = run("score", "--prompt", "x", *images)
     assert out.returncode == 2 and "exactly one of" in out.stderr
+
+
+def test_score_takes_a_reward_variant_and_refuses_contrastive_without_a_negative(tmp_path, capsys):
+    import numpy as np
+    from PIL import Image
+
+    from tadpole.cli import main
+
+    path = tmp_path / "frame.png"
+    Image.fromarray(np.full((32, 32, 3), 90, np.uint8)).save(path)
+    base = [str(path), "--prompt", "a pole pointing up", "--scorer", "mock"]
+    assert main(["score", *base, "--variant", "contrastive"]) == 2
+    assert "needs a negative_prompt" in capsys.readouterr().err
+    assert main(["score", *base, "--variant", "contrastive", "--negative-prompt", "down"]) == 0
+    contrastive = capsys.readouterr().out
+    assert main(["score", *base]) == 0
+    paper = capsys.readouterr().out
+    assert contrastive.startswith(str(path)) and contrastive != paper
