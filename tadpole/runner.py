@@ -89,6 +89,12 @@ class RunConfig:
     action_repeat: int | None = field(
         default=None, metadata={"help": "simulator steps per agent step (unset: the task's)"}
     )
+    cameras: str | None = field(
+        default=None,
+        metadata={
+            "help": "comma list of cameras scored per step, reward = their mean (multi-view)"
+        },
+    )
     render_size: int | None = field(
         default=None, metadata={"help": "frame side (unset: 64 on CPU, the task's size on GPU)"}
     )
@@ -379,6 +385,8 @@ class Run:
             argv += ["--render-size", str(p.render_size)]
         if c.episode_steps:
             argv += ["--max-steps", str(c.episode_steps)]
+        if c.cameras:
+            argv += ["--cameras", c.cameras]
         repeat = c.action_repeat or default_action_repeat(c.task)
         if repeat:
             argv += ["--action-repeat", str(repeat)]
@@ -553,7 +561,7 @@ def plot(run_dir: Path) -> Path | None:
 class _Progress:
     """A live bar on a terminal; in a log file, one plain line every 15 s.
 
-    Rates are over the last 30 s. Each env step scores one frame (one camera view).
+    Rates are over the last 30 s. Each env step scores one frame per camera view.
     """
 
     def __init__(self, run: Run, total: int, start_steps: int):
@@ -573,10 +581,11 @@ class _Progress:
         self.samples = [(t, n) for t, n in self.samples if now - t < 30.0] + [(now, steps)]
         (t0, s0), (t1, s1) = self.samples[0], self.samples[-1]
         rate = (s1 - s0) / max(t1 - t0, 1e-6)
+        views = len(self.run.cfg.cameras.split(",")) if self.run.cfg.cameras else 1
         rows = [r for r in read_metrics(self.run.run_dir) if r["kind"] == "train"]
         text, gt = _mean(rows, "text_return"), _mean(rows, "gt_return")
         status = (
-            f"episodes {len(rows)} | env steps/s {rate:.0f} | frames scored/s {rate:.0f} | "
+            f"episodes {len(rows)} | env steps/s {rate:.0f} | frames scored/s {rate * views:.0f} | "
             f"text reward {text:.2f} | gt return {gt:.1f}"
         )
         if self.bar is not None:
