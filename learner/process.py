@@ -426,6 +426,16 @@ class Learner:
         }
         self._weights = (self._weights[0] + 1, save(state))
 
+    @property
+    def weights_version(self) -> int:
+        """The latest published weights' version (0: none yet)."""
+        return self._weights[0]
+
+    def wake(self) -> None:
+        """Wake the training thread (at shutdown)."""
+        with self._new_data:
+            self._new_data.notify_all()
+
     def weights(self) -> tuple[int, bytes]:
         with self._lock:
             if self._weights[0] == 0:
@@ -579,7 +589,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             actions=np.ascontiguousarray(actions, dtype="<f4").tobytes(),
             shape=list(actions.shape),
             random=random,
-            weights_version=self.learner._weights[0],
+            weights_version=self.learner.weights_version,
         )
 
     def PutEpisode(self, request: learner_pb2.Episode, context: grpc.ServicerContext):
@@ -674,8 +684,7 @@ class LearnerServer:
         self.grpc.stop(grace).wait()
         self.servicer.batcher.close()
         self._stop.set()
-        with self.learner._new_data:
-            self.learner._new_data.notify_all()
+        self.learner.wake()
         self._trainer.join(60)
         self.learner.checkpoint()
         self.learner.close()

@@ -336,8 +336,9 @@ class Run:
         self.servers: list[Child] = []
         self.learner: Child | None = None
         self.actors: list[Child] = []
-        self.stopping = threading.Event()
         self._steps = 0
+        self._learner_channel: Any = None
+        self._learner_stub: Any = None
 
     # -- start ------------------------------------------------------------------------------
 
@@ -443,11 +444,11 @@ class Run:
 
         from tadpole.protos import learner_pb2, learner_pb2_grpc
 
+        if self._learner_stub is None:  # one channel; it reconnects across learner restarts
+            self._learner_channel = grpc.insecure_channel(self.learner_address)
+            self._learner_stub = learner_pb2_grpc.LearnerServiceStub(self._learner_channel)
         try:
-            with grpc.insecure_channel(self.learner_address) as channel:
-                info = learner_pb2_grpc.LearnerServiceStub(channel).GetInfo(
-                    learner_pb2.LearnerInfoRequest(), timeout=5.0
-                )
+            info = self._learner_stub.GetInfo(learner_pb2.LearnerInfoRequest(), timeout=5.0)
             self._steps = int(info.env_steps)
         except grpc.RpcError:
             pass
@@ -493,6 +494,8 @@ class Run:
                 child.terminate()
             for child in group:
                 codes[child.name] = child.stop(60.0)
+        if self._learner_channel is not None:
+            self._learner_channel.close()
         return codes
 
 
