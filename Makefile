@@ -12,7 +12,7 @@ help:
 	@echo "make demo       setup, build the tiny model, serve it over gRPC and score a frame"
 	@echo "make test       setup, then run the test suite (CPU, no weights, no network)"
 	@echo "make lint       ruff check + format check;  make typecheck: mypy"
-	@echo "make protos     regenerate the gRPC stubs from protos/*.proto"
+	@echo "make protos     regenerate the gRPC stubs from tadpole/protos/*.proto"
 	@echo "make bench      print the CPU benchmark figures"
 
 $(STAMP): pyproject.toml setup.py
@@ -42,13 +42,13 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 typecheck: $(STAMP)
-	$(BIN)/mypy tadpole server actor learner toy
+	$(BIN)/mypy tadpole
 
 protos: $(STAMP)
-	$(BIN)/python protos/build.py
+	$(BIN)/python tadpole/protos/build.py
 
 bench: $(STAMP)
 	$(BIN)/tadpole bench all
 
 clean:
-	rm -rf build *.egg-info .pytest_cache .ruff_cache .mypy_cache protos/*_pb2*.py protos/*_pb2.pyi
+	rm -rf build *.egg-info .pytest_cache .ruff_cache .mypy_cache tadpole/protos/*_pb2*.py tadpole/protos/*_pb2.pyi

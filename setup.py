@@ -1,4 +1,4 @@
-"""Build hook: generate the protobuf/gRPC stubs (protos/build.py) before packaging."""
+"""Build hook: generate the protobuf/gRPC stubs (tadpole/protos/build.py) before packaging."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 class BuildPyWithProtos(build_py):
     def run(self) -> None:
         spec = importlib.util.spec_from_file_location(
-            "tadpole_protos_build", os.path.join(HERE, "protos", "build.py")
+            "tadpole_protos_build", os.path.join(HERE, "tadpole", "protos", "build.py")
         )
         assert spec is not None and spec.loader is not None
         module = importlib.util.module_from_spec(spec)

@@ -36,7 +36,7 @@ from typing import Any, Literal
 
 from tadpole.config import add_arguments, from_args
 
-TOY_MODEL = Path(__file__).resolve().parent.parent / "models" / "toy-cartpole"
+TOY_MODEL = Path(__file__).resolve().parent / "models" / "toy-cartpole"
 """The toy text-to-image model the project trains and ships (see `tadpole train-toy-model`)."""
 SD_IMAGE_MODEL = "stabilityai/stable-diffusion-2-1-base"
 TOY_PROMPT, TOY_NEGATIVE_PROMPT = "a pole pointing up", "a pole hanging down"
@@ -173,7 +173,7 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
             str(TOY_MODEL),
             (
                 "the project's toy cartpole model (trained on rendered cartpole frames, ships in "
-                "models/toy-cartpole) fits this task and runs on a CPU"
+                "the toy model shipped in the package) fits this task and runs on a CPU"
             ),
         )
     if _model_present(SD_IMAGE_MODEL):

@@ -14,7 +14,7 @@ from tadpole.toy import captions
 from tadpole.toy.captions import DOWN, UP, pose, vocabulary, wrap_angle
 from tadpole.toy.metrics import auc, ranks, spearman
 
-SHIPPED = Path(__file__).resolve().parents[1] / "models" / "toy-cartpole"
+SHIPPED = Path(__file__).resolve().parents[1] / "tadpole" / "models" / "toy-cartpole"
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """`eval-reward --model DIR`: does the reward mean what the prompt says? A semantic report.
 
-    python -m tadpole.toy.evaluate --model models/toy-cartpole [--frames 384] [--out DIR]
+    python -m tadpole.toy.evaluate --model tadpole/models/toy-cartpole [--frames 384] [--out DIR]
 
 On held-out cartpole frames rendered fresh (a third upright, a third hanging, a third of any
 pose), for the prompts "a pole pointing up" and "a pole hanging down" (each the other's

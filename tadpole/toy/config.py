@@ -72,7 +72,7 @@ class EvalRewardConfig:
     """`tadpole eval-reward`: a semantic report of the reward variants on held-out frames."""
 
     model: str = field(
-        default="models/toy-cartpole", metadata={"help": "the toy model folder to evaluate"}
+        default="tadpole/models/toy-cartpole", metadata={"help": "the toy model folder to evaluate"}
     )
     out: str = field(default="eval-reward", metadata={"help": "folder for eval.json, sweep.png"})
     task: str = field(default="cartpole-swingup", metadata={"help": "cartpole task"})

@@ -4,7 +4,7 @@ The stubs are generated, never hand-placed or committed. protoc sees this folder
 the virtual path `tadpole/protos`, so the stubs import each other as
 `tadpole.protos.<name>_pb2` and need no PYTHONPATH tricks (grpc/grpc#29390).
 
-By hand: `python protos/build.py` (or `make protos`).
+By hand: `python tadpole/protos/build.py` (or `make protos`).
 """
 
 from __future__ import annotations

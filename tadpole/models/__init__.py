@@ -1,0 +1,1 @@
+"""Models shipped with the package: the toy cartpole diffusion model (`toy-cartpole/`)."""
