@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from tadpole.server.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
+from tadpole.common.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
 
 
 class Recorder:

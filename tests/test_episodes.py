@@ -1,4 +1,4 @@
-"""The episode codec (tadpole.episodes): round trips, every validation error, hostile bytes."""
+"""The episode codec (tadpole.common.episodes): round trips, every validation error, hostile bytes."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from tadpole.episodes import (
+from tadpole.common.episodes import (
     MAX_STEPS,
     Episode,
     EpisodeError,

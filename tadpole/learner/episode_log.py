@@ -18,7 +18,7 @@ import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
-from tadpole.episodes import Episode, decode_episode, encode_episode
+from tadpole.common.episodes import Episode, decode_episode, encode_episode
 
 log = logging.getLogger(__name__)
 

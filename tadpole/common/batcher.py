@@ -1,0 +1,207 @@
+"""Dynamic batching across concurrent requests, for any protocol and any batched function.
+
+Requests queue up; one worker thread takes the first, waits up to `max_delay_s` (counted from
+when that first request was queued) for more, up to `max_batch` units, and calls the batched
+function once. With `idle_s` set, a batch also closes once no new request has arrived for that
+long, so a lone request waits only `idle_s`. The queue is bounded (`QueueFull` when it is
+full), expired requests are dropped before they are computed, and a batch that fails is
+retried request by request so one bad request cannot spoil the others. Results come back as
+`concurrent.futures.Future`s, which thread-pool servers wait on and asyncio servers wrap.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class QueueFull(RuntimeError):
+    """The batcher's queue is full; the caller should back off and retry."""
+
+
+class DeadlineExpired(TimeoutError):
+    """The request's deadline passed before it was computed; it was dropped."""
+
+
+class BatcherClosed(RuntimeError):
+    """The batcher was closed before the request was computed."""
+
+
+@dataclass
+class _Pending(Generic[T, R]):
+    payload: T
+    size: int
+    deadline: float | None  # time.monotonic() seconds
+    queued_at: float
+    future: Future[R] = field(default_factory=Future)
+
+
+@dataclass
+class BatcherStats:
+    """Counters, read by metrics and benchmarks."""
+
+    batches: int = 0
+    items: int = 0
+    units: int = 0
+    expired: int = 0
+    rejected: int = 0
+    failed_batches: int = 0
+    batch_units: deque[int] = field(default_factory=lambda: deque(maxlen=100_000))
+    """Units per batch, most recent last (bounded)."""
+
+
+class DynamicBatcher(Generic[T, R]):
+    """Collects payloads from many threads into batches for `fn(payloads) -> results`."""
+
+    def __init__(
+        self,
+        fn: Callable[[Sequence[T]], Sequence[R]],
+        *,
+        max_batch: int,
+        max_delay_s: float,
+        max_queue: int,
+        idle_s: float | None = None,
+        settle_s: float | None = None,
+        name: str = "batcher",
+        on_batch: Callable[[int, int, float], None] | None = None,
+    ):
+        if max_batch < 1 or max_queue < 1 or max_delay_s < 0:
+            raise ValueError("max_batch and max_queue must be >= 1 and max_delay_s >= 0")
+        self.fn = fn
+        self.max_batch = max_batch
+        self.max_delay_s = max_delay_s
+        self.max_queue = max_queue
+        self.idle_s = idle_s
+        self.settle_s = settle_s
+        self._last_done = 0.0
+        self.on_batch = on_batch
+        self.stats = BatcherStats()
+        self._queue: deque[_Pending[T, R]] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def depth(self) -> int:
+        """Requests waiting, not yet taken into a batch."""
+        return len(self._queue)
+
+    def submit(self, payload: T, size: int = 1, deadline: float | None = None) -> Future[R]:
+        """Queue one payload of `size` units; `deadline` is a time.monotonic() instant.
+
+        Raises QueueFull when `max_queue` requests are waiting.
+        """
+        pending: _Pending[T, R] = _Pending(payload, size, deadline, time.monotonic())
+        with self._cond:
+            if self._closed:
+                raise BatcherClosed("the batcher is closed")
+            if len(self._queue) >= self.max_queue:
+                self.stats.rejected += 1
+                raise QueueFull(f"queue full: {len(self._queue)} requests waiting")
+            self._queue.append(pending)
+            self._cond.notify()
+        return pending.future
+
+    def close(self, timeout: float | None = 5.0) -> None:
+        """Stop taking work; fail what is still queued; wait for the running batch."""
+        with self._cond:
+            self._closed = True
+            left = list(self._queue)
+            self._queue.clear()
+            self._cond.notify_all()
+        for p in left:
+            if p.future.set_running_or_notify_cancel():
+                p.future.set_exception(BatcherClosed("the batcher closed before this ran"))
+        self._thread.join(timeout)
+
+    def _take_batch(self) -> list[_Pending[T, R]] | None:
+        """Block for the first request, then gather more until full or the wait is over."""
+        with self._cond:
+            while not self._queue and not self._closed:
+                self._cond.wait()
+            if self._closed:
+                return None
+            first = self._queue.popleft()
+            batch, units = [first], first.size
+            until = first.queued_at + self.max_delay_s
+            if self.settle_s is not None:  # let the callers just answered send again
+                until = max(until, self._last_done + self.settle_s)
+            # Idle time counts from the later of the last arrival and the start of gathering.
+            last_arrival = max(
+                self._queue[-1].queued_at if self._queue else 0.0, first.queued_at, time.monotonic()
+            )
+            while units < self.max_batch:
+                if not self._queue:
+                    close_at = until
+                    if self.idle_s is not None:
+                        close_at = min(until, last_arrival + self.idle_s)
+                    remaining = close_at - time.monotonic()
+                    if remaining <= 0 or self._closed:
+                        break
+                    self._cond.wait(remaining)
+                    continue
+                if units + self._queue[0].size > self.max_batch:
+                    break
+                nxt = self._queue.popleft()
+                last_arrival = max(last_arrival, nxt.queued_at)
+                batch.append(nxt)
+                units += nxt.size
+            return batch
+
+    def _live(self, batch: list[_Pending[T, R]]) -> list[_Pending[T, R]]:
+        """Drop cancelled and expired requests (expired ones get DeadlineExpired)."""
+        now, live = time.monotonic(), []
+        for p in batch:
+            if p.deadline is not None and p.deadline <= now:
+                self.stats.expired += 1
+                if p.future.set_running_or_notify_cancel():
+                    p.future.set_exception(DeadlineExpired("deadline passed while queued"))
+            elif p.future.set_running_or_notify_cancel():
+                live.append(p)
+        return live
+
+    def _compute(self, batch: list[_Pending[T, R]]) -> None:
+        started = time.perf_counter()
+        try:
+            results = self.fn([p.payload for p in batch])
+            if len(results) != len(batch):
+                raise RuntimeError(f"batched fn gave {len(results)} results for {len(batch)}")
+        except Exception as e:  # isolate the culprit: retry one by one
+            self.stats.failed_batches += 1
+            if len(batch) == 1:
+                batch[0].future.set_exception(e)
+                return
+            for p in batch:
+                try:
+                    p.future.set_result(self.fn([p.payload])[0])
+                except Exception as single:
+                    p.future.set_exception(single)
+            return
+        for p, r in zip(batch, results, strict=True):
+            p.future.set_result(r)
+        units = sum(p.size for p in batch)
+        self.stats.batches += 1
+        self.stats.items += len(batch)
+        self.stats.units += units
+        self.stats.batch_units.append(units)
+        if self.on_batch is not None:
+            self.on_batch(len(batch), units, time.perf_counter() - started)
+
+    def _run(self) -> None:
+        while True:
+            batch = self._take_batch()
+            if batch is None:
+                return
+            live = self._live(batch)
+            if live:
+                self._compute(live)
+                self._last_done = time.monotonic()
