@@ -340,19 +340,31 @@ def test_batched_plan_equals_per_row_plans_and_the_official_loop(eval_mode):
         assert torch.equal(a_s, actions[i]) and torch.equal(m_s, mean[i])
 
 
-def test_eval_mode_is_deterministic_and_training_mode_explores():
+def test_eval_action_is_an_elite_drawn_by_score_without_noise_as_official():
     agent = _agent()
     obs = torch.randn(3, OBS)
 
     def run(eval_mode: bool, seed: int) -> torch.Tensor:
         gens = [torch.Generator().manual_seed(seed + i) for i in range(3)]
-        a, mean = agent.plan(obs, step=LATE, eval_mode=eval_mode, generators=gens)
-        if eval_mode:
-            assert torch.equal(a, mean[:, 0])  # the mean's first action
+        a, _ = agent.plan(obs, step=LATE, eval_mode=eval_mode, generators=gens)
         return a
 
-    assert torch.equal(run(True, 0), run(True, 0))
+    assert torch.equal(run(True, 0), run(True, 0))  # reproducible from the generators
     assert not torch.equal(run(False, 0), run(False, 50))
+    # Same draws up to the final elite choice: training adds std * noise to the eval action.
+    evaluated, explored = run(True, 7), run(False, 7)
+    assert not torch.equal(evaluated, explored)
+    # The eval action is one elite's first action, not the plan's mean: it is one of the
+    # sampled sequences, so with a different choice seed it differs from the mean's.
+    _, mean = agent.plan(obs, step=LATE, eval_mode=True, generators=[
+        torch.Generator().manual_seed(7 + i) for i in range(3)])  # fmt: skip
+    assert not torch.equal(evaluated, mean[:, 0].clamp(-1, 1))
+    # The draws are the official loop's, row by row (the final elite choice included).
+    a1, _ = agent.plan(obs, step=LATE, eval_mode=True, generators=[
+        torch.Generator().manual_seed(3 + i) for i in range(3)])  # fmt: skip
+    a2, _ = agent.plan_single(obs[1], step=LATE, eval_mode=True,
+                              generator=torch.Generator().manual_seed(4))  # fmt: skip
+    assert torch.equal(a1[1], a2)
     a, _ = agent.plan(obs, step=LATE, eval_mode=False)  # the agent's own generator
     assert a.shape == (3, ACT)
 

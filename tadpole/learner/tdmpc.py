@@ -189,9 +189,9 @@ class TDMPC:
     - `plan` never returns seed-phase random actions: the caller decides (`seeding`,
       `random_actions`). Its schedules (horizon, std floor) are read at the `step` it is
       given; the official reads the std floor from the last update's step, one step behind.
-    - `eval_mode` returns the final mean's first action (deterministic); the official samples
-      an elite by score even in evaluation. Training mode is the official rule: an elite
-      drawn by score, plus its std times Gaussian noise. Actions are clamped to [-1, 1].
+    - Actions are the official rule: the first action of an elite drawn by score (softmax
+      of temperature * value over the elites), plus the final std times Gaussian noise in
+      training mode only (`eval_mode`: no noise). Actions are clamped to [-1, 1].
     - Importance weights multiply each sample's loss: the official `(B, 1) * (B,)` broadcast
       scales the mean loss by the batch's mean weight instead.
     - The target EMA cadence counts updates (the first update, then every `update_freq`-th),
@@ -350,11 +350,10 @@ class TDMPC:
             std = var.sqrt().clamp(floor, cfg.init_std)  # (N, H, A)
             mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
 
-        if eval_mode:
-            action = mean[:, 0]  # (N, A)
-        else:
-            choice = draws.categorical(score)  # (N,)
-            action = elite_actions[torch.arange(n, device=self.device), 0, choice]  # (N, A)
+        # The official rule: the first action of an elite drawn by score; noise in training only.
+        choice = draws.categorical(score)  # (N,)
+        action = elite_actions[torch.arange(n, device=self.device), 0, choice]  # (N, A)
+        if not eval_mode:
             action = action + std[:, 0] * draws.normal((a_dim,), self.device)
         return action.clamp(-1, 1), mean
 
@@ -422,11 +421,9 @@ class TDMPC:
             std = (var / norm).sqrt().clamp(floor, cfg.init_std)
             mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
 
-        if eval_mode:
-            action = mean[0]
-        else:
-            choice = torch.multinomial(score, 1, generator=gen)
-            action = elite_actions[0, choice[0]]
+        choice = torch.multinomial(score, 1, generator=gen)
+        action = elite_actions[0, choice[0]]
+        if not eval_mode:
             action = action + std[0] * torch.randn((a_dim,), generator=gen, device=self.device)
         return action.clamp(-1, 1), mean
 
@@ -600,6 +597,15 @@ class TDMPC:
         self.pi_optim.load_state_dict(pi_optim)
         self.generator.set_state(state["generator"].cpu())
         self.updates = int(state["updates"])
+
+    def planner(self, generator: torch.Generator) -> TDMPC:
+        """A planning copy of this agent, for acting while it learns: a frozen copy of the
+        online model and `generator` for its draws. Only `plan` and `plan_single` may be
+        called on it; `update` on this agent never changes what it plans with."""
+        snap = copy.copy(self)
+        snap.model = copy.deepcopy(self.model).requires_grad_(False)
+        snap.generator = generator
+        return snap
 
     def policy_state_dict(self) -> dict[str, torch.Tensor]:
         """The online TOLD weights an actor needs to plan locally (no target, no optimiser)."""
