@@ -111,6 +111,71 @@ class DynamicBatcher(Generic[T, R]):
             self._cond.notify()
         return pending.future
 
+    def submit_parts(
+        self,
+        parts: Sequence[T],
+        sizes: Sequence[int],
+        join: Callable[[list[R]], R],
+        deadline: float | None = None,
+    ) -> Future[R]:
+        """Queue a large request cut into `parts`, one part at a time; `join` merges the results.
+
+        Part i+1 is queued, at the back, only once part i is computed, so requests that arrive
+        meanwhile are computed between a large request's parts instead of waiting for all of
+        them. QueueFull can only come for the first part. Cancelling the returned future, or
+        its deadline passing, drops the parts not yet computed (DeadlineExpired).
+        """
+        if len(parts) != len(sizes) or not parts:
+            raise ValueError("give one size per part, and at least one part")
+        if len(parts) == 1:
+            return self.submit(parts[0], sizes[0], deadline)
+        whole: Future[R] = Future()
+        results: list[R] = []
+        current: list[Future[R]] = []
+
+        def queue(i: int) -> None:
+            pending: _Pending[T, R] = _Pending(parts[i], sizes[i], deadline, time.monotonic())
+            with self._cond:
+                if self._closed:
+                    raise BatcherClosed("the batcher is closed")
+                if i == 0 and len(self._queue) >= self.max_queue:
+                    self.stats.rejected += 1
+                    raise QueueFull(f"queue full: {len(self._queue)} requests waiting")
+                current.append(pending.future)
+                pending.future.add_done_callback(lambda f: part_done(i, f))
+                self._queue.append(pending)
+                self._cond.notify()
+
+        def part_done(i: int, part: Future[R]) -> None:
+            if whole.done():
+                return
+            if part.cancelled():
+                whole.cancel()
+                return
+            error = part.exception()
+            if error is not None:
+                _fail(whole, error)
+                return
+            results.append(part.result())
+            if i + 1 == len(parts):
+                try:
+                    whole.set_result(join(results))
+                except Exception as e:
+                    _fail(whole, e)
+                return
+            try:
+                queue(i + 1)
+            except Exception as e:  # closed meanwhile
+                _fail(whole, e)
+
+        def whole_done(f: Future[R]) -> None:
+            if f.cancelled() and current:
+                current[-1].cancel()
+
+        queue(0)
+        whole.add_done_callback(whole_done)
+        return whole
+
     def close(self, timeout: float | None = 5.0) -> None:
         """Stop taking work; fail what is still queued; wait for the running batch."""
         with self._cond:
@@ -205,3 +270,11 @@ class DynamicBatcher(Generic[T, R]):
             if live:
                 self._compute(live)
                 self._last_done = time.monotonic()
+
+
+def _fail(future: Future, error: BaseException) -> None:
+    """Set `error` on a future unless it is already done (a cancel may have won the race)."""
+    try:
+        future.set_exception(error)
+    except Exception:  # InvalidStateError: done already
+        pass
