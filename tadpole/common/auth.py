@@ -26,7 +26,7 @@ from typing import Annotated, Any
 import grpc
 
 TOKEN_ENV = "TADPOLE_TOKEN"
-"""The environment variable `tadpole serve`, `tadpole learn` and `tadpole score` read a token from."""
+"""The environment variable that `tadpole serve`, `learn` and `score` read a token from."""
 
 AUTH_KEY = "authorization"
 """The gRPC metadata key (lower-case, as gRPC delivers it) and HTTP header of the token."""
