@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -81,3 +83,30 @@ def test_damage_in_the_middle_is_an_error_not_silent_loss(tmp_path):
     path.write_bytes(bytes(data))
     with pytest.raises(LogCorrupt, match="checksum"):
         EpisodeLog(path)
+
+
+def test_a_reader_never_cuts_the_record_the_writer_is_writing(tmp_path):
+    from tadpole.common.episodes import encode_episode
+    from tadpole.learner.episode_log import _HEADER, MAGIC
+
+    path = tmp_path / "episodes.log"
+    writer = EpisodeLog(path)
+    writer.append(episode("a", 0))
+    # The writer is half-way through the next record (header and part of the payload out).
+    payload = encode_episode(episode("a", 1))
+    record = _HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
+    half = len(record) // 2
+    with open(path, "ab") as f:
+        f.write(record[:half])
+    size = path.stat().st_size
+    reader = EpisodeLog(path, readonly=True)
+    assert [ep.episode for ep in reader] == [0]  # it stops before the torn record
+    assert path.stat().st_size == size  # and leaves it alone
+    with pytest.raises(PermissionError, match="read-only"):
+        reader.append(episode("b", 0))
+    with open(path, "ab") as f:  # the writer finishes the record
+        f.write(record[half:])
+    assert [ep.episode for ep in EpisodeLog(path, readonly=True)] == [0, 1]
+    with pytest.raises(FileNotFoundError, match="no episode log"):
+        EpisodeLog(tmp_path / "missing.log", readonly=True)
+    writer.close()

@@ -3,8 +3,10 @@
 Each record is `MAGIC | u32 length | u32 crc32 | payload`, the payload being one episode's
 msgpack document (`tadpole.episodes.encode_episode`). A record is on disk (flushed and
 fsynced) before `append` returns, so an acknowledged episode survives a killed learner.
-On open, the log is scanned; a torn last record (a crash mid-write) is cut off, and any
-other damage is an error rather than silently lost data. The replay buffer is rebuilt by
+On open, the log is scanned; the writer (the learner, the only one) cuts a torn last record
+(a crash mid-write) off, and any other damage is an error rather than silently lost data.
+Readers open it with `readonly=True`: they never change the file, and a record the writer
+is still writing looks torn to them, so they stop before it. The replay buffer is rebuilt by
 replaying the records in order.
 """
 
@@ -17,6 +19,7 @@ import threading
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 from tadpole.common.episodes import Episode, decode_episode, encode_episode
 
@@ -33,14 +36,21 @@ class LogCorrupt(RuntimeError):
 class EpisodeLog:
     """Episodes keyed by (actor_id, episode), each stored once, in arrival order."""
 
-    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = True):
+    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = True, readonly: bool = False):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.readonly = readonly
         self._fsync = fsync
         self._lock = threading.Lock()
         self._seen: set[tuple[str, int]] = set()
         self.episodes = 0
         self.steps = 0
+        self._file: BinaryIO | None = None
+        if readonly:
+            if not self.path.exists():
+                raise FileNotFoundError(f"no episode log at {self.path}")
+            self._scan()
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         valid = self._scan()
         self._file = open(self.path, "ab")  # noqa: SIM115 - held open for the log's life
         if self._file.tell() != valid:
@@ -89,6 +99,8 @@ class EpisodeLog:
     def append(self, ep: Episode) -> bool:
         """Store `ep` durably; False (and nothing written) when it is already in the log."""
         with self._lock:
+            if self._file is None:
+                raise PermissionError(f"episode log {self.path} is open read-only")
             if (ep.actor_id, ep.episode) in self._seen:
                 return False
             payload = encode_episode(ep)
@@ -102,10 +114,12 @@ class EpisodeLog:
     def __iter__(self) -> Iterator[Episode]:
         """Every stored episode, in arrival order."""
         with self._lock:
-            self._file.flush()
+            if self._file is not None:
+                self._file.flush()
         for _, payload in self._records():
             yield decode_episode(payload)
 
     def close(self) -> None:
         with self._lock:
-            self._file.close()
+            if self._file is not None:
+                self._file.close()
