@@ -225,13 +225,53 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 DELEGATED = {
-    "run": ("tadpole.runner", "run it all locally: reward server(s), learner and actors"),
-    "actor": ("tadpole.actor.process", "step environments, score their frames, ship episodes"),
-    "learn": ("tadpole.learner.process", "the TD-MPC learner serving LearnerService"),
-    "train-toy-model": ("tadpole.toy.train", "train the toy cartpole text-to-image model"),
-    "eval-reward": ("tadpole.toy.evaluate", "semantic report of a reward model on held-out frames"),
+    "run": (
+        "tadpole.runner",
+        "tadpole.runner:build_parser",
+        "run it all locally: reward server(s), learner and actors",
+    ),
+    "actor": (
+        "tadpole.actor.process",
+        "tadpole.actor.process:build_parser",
+        "step environments, score their frames, ship episodes",
+    ),
+    "learn": (
+        "tadpole.learner.process",
+        "tadpole.learner.config:build_parser",
+        "the TD-MPC learner serving LearnerService",
+    ),
+    "train-toy-model": (
+        "tadpole.toy.train",
+        "tadpole.toy.config:build_train_parser",
+        "train the toy cartpole text-to-image model",
+    ),
+    "eval-reward": (
+        "tadpole.toy.evaluate",
+        "tadpole.toy.config:build_eval_parser",
+        "semantic report of a reward model on held-out frames",
+    ),
 }
-"""Subcommands whose module parses its own flags (`tadpole learn --help` shows them)."""
+"""Subcommands whose module parses its own flags: (module with `main(argv)`, its light parser
+`module:function` that imports no torch, diffusers, MuJoCo or gymnasium, summary)."""
+
+EXTRAS = {"torch": "server", "diffusers": "server", "transformers": "server"}
+EXTRAS |= {"mujoco": "sim", "dm_control": "sim", "metaworld": "sim", "gymnasium": "sim"}
+EXTRAS |= {"tensorboard": "learn", "tqdm": "learn", "matplotlib": "learn"}
+"""Top-level module -> the extra that installs it, for a one-line "install this" message."""
+
+
+def _missing_extra(command: str, e: ModuleNotFoundError) -> int:
+    """One line naming the extra to install, for a subcommand whose extra is missing."""
+    top = (e.name or "").partition(".")[0]
+    extra = EXTRAS.get(top)
+    if extra is None:
+        raise e
+    print(
+        f"tadpole {command}: needs the {extra!r} extra ({top} is not installed): "
+        f"pip install 'tadpole-rl[{extra}]'",
+        file=sys.stderr,
+    )
+    return 2
 
 
 def _command_index(argv: list[str]) -> int | None:
@@ -249,7 +289,8 @@ def _command_index(argv: list[str]) -> int | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from tadpole.server.service import ServeConfig
+    """The `tadpole` parser; builds with the core install alone (no torch, MuJoCo, ...)."""
+    from tadpole.common.serve_config import ServeConfig
 
     parser = argparse.ArgumentParser(
         prog="tadpole",
@@ -300,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", action="store_true", help="write a tiny AnimateDiff pipeline instead")
     p.set_defaults(fn=_make_tiny_model)
 
-    for name, (_, summary) in DELEGATED.items():
+    for name, (_, _, summary) in DELEGATED.items():
         sub.add_parser(name, help=summary, add_help=False)
 
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
@@ -322,11 +363,22 @@ def main(argv: list[str] | None = None) -> int:
         _logging(front.parse_args(argv[:at]).log_level)
         import importlib
 
-        module = importlib.import_module(DELEGATED[argv[at]][0])
-        return int(module.main(argv[at + 1 :]) or 0)
+        module_name, parser_at, _ = DELEGATED[argv[at]]
+        rest = argv[at + 1 :]
+        parser_module, _, parser_fn = parser_at.partition(":")
+        # --help and bad flags are answered here, before the heavy module is imported
+        getattr(importlib.import_module(parser_module), parser_fn)().parse_args(rest)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as e:
+            return _missing_extra(argv[at], e)
+        return int(module.main(rest) or 0)
     args = build_parser().parse_args(argv)
     _logging(args.log_level)
-    return int(args.fn(args) or 0)
+    try:
+        return int(args.fn(args) or 0)
+    except ModuleNotFoundError as e:
+        return _missing_extra(args.command, e)
 
 
 def _logging(level: str) -> None:

@@ -116,6 +116,21 @@ class RunConfig:
         default=None, metadata={"help": "continue the run in this folder (its run.json)"}
     )
     progress: bool = field(default=True, metadata={"help": "show a live progress bar"})
+    ray: str | None = field(
+        default=None,
+        metadata={
+            "help": "run on the Ray cluster at this address (or auto) instead of as local "
+            "processes; needs the 'ray' extra"
+        },
+    )
+    resources: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "with --ray: resource requests per role, ROLE:KEY=VALUE[,KEY=VALUE] "
+            "(roles reward, learner, actor; keys CPU, GPU, memory or a custom resource; "
+            "default: GPU=1 for reward and learner where the cluster has GPUs, actor CPU=1)"
+        },
+    )
     start_timeout_s: float = field(
         default=300.0, metadata={"help": "how long a process may take to become ready"}
     )
@@ -192,8 +207,9 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
     )
 
 
-def make_plan(config: RunConfig) -> Plan:
-    cuda = _has_cuda()
+def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
+    """The run's plan; `cuda` says whether the processes will have a GPU (default: this host)."""
+    cuda = _has_cuda() if cuda is None else cuda
     scorer, model, why = choose_scorer(config, cuda)
     device = config.device if config.device != "auto" else ("cuda" if cuda else "cpu")
     preset = config.preset or ("cpu-small" if device == "cpu" else "")
@@ -312,7 +328,11 @@ class Child:
             return ""
 
 
-class ChildFailed(RuntimeError):
+class RunFailed(RuntimeError):
+    """A process of the run failed for good; the message says which and where its log is."""
+
+
+class ChildFailed(RunFailed):
     def __init__(self, child: Child, code: int):
         super().__init__(
             f"{child.name} exited with code {code}; last lines of {child.log_path}:\n{child.tail()}"
@@ -424,6 +444,11 @@ class Run:
             )
             child.start()
             self.actors.append(child)
+
+    def stop_actors(self) -> None:
+        """Stop the training actors (each flushes its acknowledged episodes first)."""
+        for actor in self.actors:
+            actor.stop(60.0)
 
     def _wait(self, probe, child: Child, timeout: float) -> None:
         until = time.monotonic() + timeout
@@ -604,7 +629,8 @@ class _Progress:
             self.bar.close()
 
 
-def execute(plan: Plan, run_dir: Path) -> int:
+def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
+    """Run the plan to its end with local processes, or with `run` (e.g. a Ray job)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run.json").write_text(json.dumps(dataclasses.asdict(plan), indent=2) + "\n")
     cfg = RunConfig(**plan.config)
@@ -622,7 +648,7 @@ def execute(plan: Plan, run_dir: Path) -> int:
         print(
             "tadpole run: TD-MPC preset cpu-small (a small CPU preset, not the paper's)", flush=True
         )
-    run = Run(plan, run_dir)
+    run = run if run is not None else Run(plan, run_dir)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
@@ -637,13 +663,12 @@ def execute(plan: Plan, run_dir: Path) -> int:
         progress.close()
         if not stop.is_set():
             print("tadpole run: training steps done; one evaluation episode", flush=True)
-            for actor in run.actors:  # stop training first so evaluation sees the final model
-                actor.stop(60.0)
+            run.stop_actors()  # stop training first so evaluation sees the final model
             run.eval_episode()
         else:
             print("\ntadpole run: interrupted; stopping cleanly", flush=True)
             code = 130
-    except (ChildFailed, TimeoutError) as e:
+    except (RunFailed, TimeoutError) as e:
         print(f"tadpole run: {e}", file=sys.stderr, flush=True)
         code = 1
     finally:
@@ -676,15 +701,21 @@ def resume_plan(run_dir: Path, config: RunConfig, argv_steps: bool) -> Plan:
     return plan
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """`tadpole run` flags, one per RunConfig field."""
     parser = argparse.ArgumentParser(prog="tadpole run", description=RunConfig.__doc__)
     add_arguments(parser, RunConfig)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     return run_from_args(args, argv if argv is not None else sys.argv[1:])
 
 
 def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
     config = from_args(RunConfig, args)
+    plan: Plan | None
     if config.resume:
         run_dir = Path(config.resume)
         if not (run_dir / "run.json").exists():
@@ -697,8 +728,31 @@ def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
         if (run_dir / "run.json").exists():
             print(f"tadpole run: {run_dir} holds a run; use --resume {run_dir}", file=sys.stderr)
             return 2
-        plan = make_plan(config)
+        plan = None
+    if config.ray:
+        return _execute_on_ray(config, plan, run_dir)
+    plan = plan or make_plan(config)
     return execute(plan, run_dir)
+
+
+def _execute_on_ray(config: RunConfig, plan: Plan | None, run_dir: Path) -> int:
+    """`--ray ADDRESS`: the same plan and run folder, with Ray placing the processes."""
+    try:
+        from tadpole import cluster
+    except ImportError:
+        print("tadpole run: --ray needs the 'ray' extra: pip install 'tadpole-rl[ray]'",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    try:
+        requested = cluster.parse_resources(config.resources)
+    except ValueError as e:
+        print(f"tadpole run: {e}", file=sys.stderr)
+        return 2
+    total = cluster.connect(config.ray or "auto")
+    resources = {**cluster.default_resources(total), **requested}
+    if plan is None:
+        plan = make_plan(config, cuda=any(r.get("GPU", 0) > 0 for r in resources.values()))
+    return execute(plan, run_dir, cluster.RayRun(plan, run_dir, resources))
 
 
 if __name__ == "__main__":

@@ -1,1 +1,4 @@
-"""What several processes share and none of them owns: torch-free (no torch, diffusers, MuJoCo or gymnasium imports here)."""
+"""What several processes share and none of them owns.
+
+Torch-free: no torch, diffusers, MuJoCo or gymnasium imports here.
+"""

@@ -1,4 +1,4 @@
-"""TD-MPC hyperparameters: one frozen dataclass, the paper's presets, and the schedules.
+"""TD-MPC hyperparameters (a frozen dataclass, the presets, the schedules) and LearnConfig.
 
 The defaults are the official TD-MPC defaults (nicklashansen/tdmpc, `cfgs/default.yaml`), which
 the TADPoLe paper uses unchanged (its Table A3); the presets add the per-task lines of the
@@ -11,8 +11,13 @@ code, where `step` counts environment transitions stored in the replay buffer.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
+
+from tadpole.config import add_arguments
 
 
 def linear_schedule(start: float, end: float, duration: int, step: int) -> float:
@@ -247,3 +252,101 @@ def preset_for(task: str) -> TDMPCConfig:
     if domain == "mw":
         return PRESETS["metaworld"]
     return PRESETS["default"]
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """`tadpole learn`: the TD-MPC learner serving LearnerService."""
+
+    task: str = field(
+        default="cartpole-swingup", metadata={"help": "task name (tadpole.actor.envs.list_tasks)"}
+    )
+    prompt: str | None = field(
+        default=None, metadata={"help": "the text prompt (recorded; actors send the rewards)"}
+    )
+    run_dir: str = field(
+        default="runs/learner",
+        metadata={"help": "run folder: episode log, checkpoints, metrics; resumed if present"},
+    )
+    host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
+    port: int = field(default=50061, metadata={"help": "gRPC port (0 picks a free one)"})
+    port_file: str | None = field(
+        default=None, metadata={"help": "write the bound port to this file once listening"}
+    )
+    preset: str | None = field(
+        default=None,
+        metadata={"help": f"TD-MPC preset ({', '.join(PRESETS)}); unset: by task"},
+    )
+    set: list[str] = field(
+        default_factory=list,
+        metadata={"help": "TD-MPC overrides as KEY=VALUE, e.g. seed_steps=1000 batch_size=256"},
+    )
+    device: str = field(default="cpu", metadata={"help": "torch device for model and planning"})
+    threads: int = field(
+        default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 suits a busy CPU)"}
+    )
+    seed: int = field(default=0, metadata={"help": "seed of the model, replay and planner"})
+    max_act_batch: int = field(
+        default=64, metadata={"help": "states planned together in one MPPI call"}
+    )
+    act_delay_ms: float = field(
+        default=2.0, metadata={"help": "Act batching wait, from the first queued request"}
+    )
+    checkpoint_every: int = field(
+        default=5000, metadata={"help": "write a checkpoint every this many env steps"}
+    )
+    eval_every: int = field(
+        default=0,
+        metadata={"help": "ask for an evaluation episode every N training episodes (0: never)"},
+    )
+    publish_every: int = field(
+        default=100, metadata={"help": "publish policy weights every N updates (GetWeights)"}
+    )
+    train: bool = field(default=True, metadata={"help": "do gradient updates (off: serve only)"})
+    fsync: bool = field(default=True, metadata={"help": "fsync the episode log before acks"})
+    tensorboard: bool = field(default=True, metadata={"help": "write TensorBoard events"})
+    max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
+
+    def tdmpc(self) -> TDMPCConfig:
+        """The preset for the task (or the named one) with the KEY=VALUE overrides applied."""
+        base = PRESETS[self.preset] if self.preset else preset_for(self.task)
+        return apply_overrides(base, self.set)
+
+
+def apply_overrides(cfg: TDMPCConfig, items: Sequence[str]) -> TDMPCConfig:
+    """`["seed_steps=1000", "lr=3e-4"]` -> a copy of `cfg` with those fields, typed by field."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    values: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in fields:
+            raise ValueError(
+                f"bad TD-MPC override {item!r}: expected KEY=VALUE, KEY one of the "
+                f"TDMPCConfig fields"
+            )
+        current = getattr(cfg, key)
+        try:
+            if isinstance(current, bool):
+                if raw.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(raw)
+                values[key] = raw.lower() in ("true", "1")
+            elif isinstance(current, tuple):
+                values[key] = tuple(
+                    type(c)(v) for c, v in zip(current, raw.split(","), strict=True)
+                )
+            else:
+                values[key] = type(current)(raw)
+        except ValueError:
+            raise ValueError(
+                f"bad TD-MPC override {item!r}: {key} is a {type(current).__name__}"
+            ) from None
+    return dataclasses.replace(cfg, **values)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """`tadpole learn` flags, one per LearnConfig field (no torch import to build it)."""
+    parser = argparse.ArgumentParser(prog="tadpole learn", description=LearnConfig.__doc__)
+    add_arguments(parser, LearnConfig)
+    parser.add_argument("--log-level", default="WARNING")
+    return parser

@@ -20,7 +20,6 @@
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -31,7 +30,7 @@ import threading
 import time
 from collections.abc import Sequence
 from concurrent import futures
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,9 +40,10 @@ import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
-from tadpole.config import add_arguments, from_args
+from tadpole.config import from_args
 from tadpole.episodes import Episode, EpisodeError, decode_episode
-from tadpole.learner.config import PRESETS, TDMPCConfig, preset_for
+from tadpole.learner.config import LearnConfig, build_parser
+from tadpole.learner.config import apply_overrides as apply_overrides  # re-exported
 from tadpole.learner.episode_log import EpisodeLog
 from tadpole.learner.replay import ReplayBuffer
 from tadpole.learner.tdmpc import TDMPC, load_checkpoint, save_checkpoint
@@ -55,96 +55,6 @@ log = logging.getLogger(__name__)
 SERVICE_NAME = "tadpole.v1.LearnerService"
 CHECKPOINT = "checkpoint"
 METRICS_CSV = "metrics.csv"
-
-
-@dataclass(frozen=True)
-class LearnConfig:
-    """`tadpole learn`: the TD-MPC learner serving LearnerService."""
-
-    task: str = field(
-        default="cartpole-swingup", metadata={"help": "task name (tadpole.actor.envs.list_tasks)"}
-    )
-    prompt: str | None = field(
-        default=None, metadata={"help": "the text prompt (recorded; actors send the rewards)"}
-    )
-    run_dir: str = field(
-        default="runs/learner",
-        metadata={"help": "run folder: episode log, checkpoints, metrics; resumed if present"},
-    )
-    host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
-    port: int = field(default=50061, metadata={"help": "gRPC port (0 picks a free one)"})
-    port_file: str | None = field(
-        default=None, metadata={"help": "write the bound port to this file once listening"}
-    )
-    preset: str | None = field(
-        default=None,
-        metadata={"help": f"TD-MPC preset ({', '.join(PRESETS)}); unset: by task"},
-    )
-    set: list[str] = field(
-        default_factory=list,
-        metadata={"help": "TD-MPC overrides as KEY=VALUE, e.g. seed_steps=1000 batch_size=256"},
-    )
-    device: str = field(default="cpu", metadata={"help": "torch device for model and planning"})
-    threads: int = field(
-        default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 suits a busy CPU)"}
-    )
-    seed: int = field(default=0, metadata={"help": "seed of the model, replay and planner"})
-    max_act_batch: int = field(
-        default=64, metadata={"help": "states planned together in one MPPI call"}
-    )
-    act_delay_ms: float = field(
-        default=2.0, metadata={"help": "Act batching wait, from the first queued request"}
-    )
-    checkpoint_every: int = field(
-        default=5000, metadata={"help": "write a checkpoint every this many env steps"}
-    )
-    eval_every: int = field(
-        default=0,
-        metadata={"help": "ask for an evaluation episode every N training episodes (0: never)"},
-    )
-    publish_every: int = field(
-        default=100, metadata={"help": "publish policy weights every N updates (GetWeights)"}
-    )
-    train: bool = field(default=True, metadata={"help": "do gradient updates (off: serve only)"})
-    fsync: bool = field(default=True, metadata={"help": "fsync the episode log before acks"})
-    tensorboard: bool = field(default=True, metadata={"help": "write TensorBoard events"})
-    max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
-
-    def tdmpc(self) -> TDMPCConfig:
-        """The preset for the task (or the named one) with the KEY=VALUE overrides applied."""
-        base = PRESETS[self.preset] if self.preset else preset_for(self.task)
-        return apply_overrides(base, self.set)
-
-
-def apply_overrides(cfg: TDMPCConfig, items: Sequence[str]) -> TDMPCConfig:
-    """`["seed_steps=1000", "lr=3e-4"]` -> a copy of `cfg` with those fields, typed by field."""
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
-    values: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or key not in fields:
-            raise ValueError(
-                f"bad TD-MPC override {item!r}: expected KEY=VALUE, KEY one of the "
-                f"TDMPCConfig fields"
-            )
-        current = getattr(cfg, key)
-        try:
-            if isinstance(current, bool):
-                if raw.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(raw)
-                values[key] = raw.lower() in ("true", "1")
-            elif isinstance(current, tuple):
-                values[key] = tuple(
-                    type(c)(v) for c, v in zip(current, raw.split(","), strict=True)
-                )
-            else:
-                values[key] = type(current)(raw)
-        except ValueError:
-            raise ValueError(
-                f"bad TD-MPC override {item!r}: {key} is a {type(current).__name__}"
-            ) from None
-    return dataclasses.replace(cfg, **values)
 
 
 @dataclass
@@ -724,10 +634,7 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="tadpole learn", description=LearnConfig.__doc__)
-    add_arguments(parser, LearnConfig)
-    parser.add_argument("--log-level", default="WARNING")
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper())
     return run(from_args(LearnConfig, args))
 

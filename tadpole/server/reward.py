@@ -29,10 +29,9 @@ from typing import Literal
 
 import torch
 
-W_ALIGN = 2000.0
-"""Default weight of the alignment term (paper: w1)."""
-W_REC = 200.0
-"""Default weight of the reconstruction term (paper: w2)."""
+# The default weights live in tadpole.common (no torch there); re-exported here.
+from tadpole.common.defaults import W_ALIGN as W_ALIGN
+from tadpole.common.defaults import W_REC as W_REC
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
 RewardVariant = Literal["paper", "rec", "contrastive"]

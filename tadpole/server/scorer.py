@@ -17,6 +17,9 @@ from typing import Protocol
 import numpy as np
 import torch
 
+# The noise-level defaults live in tadpole.common (no torch there); re-exported here.
+from tadpole.common.defaults import NOISE_RANGE_IMAGE as NOISE_RANGE_IMAGE
+from tadpole.common.defaults import NOISE_RANGE_VIDEO as NOISE_RANGE_VIDEO
 from tadpole.server.reward import (
     DEFAULT_VARIANT,
     VARIANTS,
@@ -26,11 +29,6 @@ from tadpole.server.reward import (
     RewardVariant,
     variant_reward,
 )
-
-NOISE_RANGE_IMAGE = (400, 500)
-"""Default noise-level range [low, high) for image goal tasks (paper; Meta-World too)."""
-NOISE_RANGE_VIDEO = (500, 600)
-"""Noise-level range for Video-TADPoLe."""
 
 
 @dataclass(frozen=True)

@@ -14,23 +14,22 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent import futures
-from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Protocol
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
+from tadpole.common.serve_config import ServeConfig
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.auth import TokenInterceptor, server_credentials
 from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
-from tadpole.server.requests import Defaults, InvalidRequest, Limits, parse_score_request
-from tadpole.server.scorer import NOISE_RANGE_IMAGE, FrameTerms, ScoreJob, Scorer
+from tadpole.server.requests import InvalidRequest, parse_score_request
+from tadpole.server.scorer import FrameTerms, ScoreJob, Scorer
 from tadpole.server.video_service import (
     VIDEO_SERVICE_NAME,
     VideoCore,
-    VideoServeConfig,
     add_video_service,
     build_video_scorer,
 )
@@ -50,115 +49,6 @@ SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
 
 NO_DEADLINE_S = 1e8
 """gRPC reports a call without a deadline as ~infinite time left; beyond this means none."""
-
-
-@dataclass(frozen=True)
-class ServeConfig(VideoServeConfig):
-    """`tadpole serve`: the reward server (images; video windows with --video-scorer)."""
-
-    scorer: Literal["mock", "diffusion"] = field(
-        default="mock", metadata={"help": "mock (no model, for tests) or diffusion"}
-    )
-    model: str = field(
-        default="stabilityai/stable-diffusion-2-1-base",
-        metadata={"help": "diffusers folder or Hub id in the local HF cache (diffusion scorer)"},
-    )
-    host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
-    port: int = field(default=50051, metadata={"help": "gRPC port (0 picks a free one)"})
-    http_port: int | None = field(
-        default=None,
-        metadata={"help": "also serve HTTP (FastAPI) on this port; 0 picks one; unset: off"},
-    )
-    port_file: str | None = field(
-        default=None, metadata={"help": "write the bound port to this file once listening"}
-    )
-    max_batch: int = field(
-        default=32, metadata={"help": "noise draws (frames x noise_samples) per model call"}
-    )
-    max_delay_ms: float = field(
-        default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
-    )
-    idle_ms: float | None = field(
-        default=None,
-        metadata={
-            "help": "also close a batch once no request arrived for this long (off if unset)"
-        },
-    )
-    settle_ms: float | None = field(
-        default=3.0,
-        metadata={
-            "help": "after a model call, keep the next batch open at least this long, so the "
-            "clients just answered can join it (unset: off)"
-        },
-    )
-    max_queue: int = field(
-        default=1024, metadata={"help": "queued requests before RESOURCE_EXHAUSTED"}
-    )
-    mock_latency_ms: float = field(
-        default=0.0, metadata={"help": "mock scorer: simulated model time per batch"}
-    )
-    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:1, ..."})
-    dtype: Literal["auto", "float32", "float16", "bfloat16"] = field(
-        default="auto", metadata={"help": "auto: float16 on GPU, float32 on CPU"}
-    )
-    noise_range: tuple[int, int] = field(
-        default=NOISE_RANGE_IMAGE, metadata={"help": "default noise-level range [low, high)"}
-    )
-    w_align: float = field(default=2000.0, metadata={"help": "default alignment weight (w1)"})
-    w_rec: float = field(default=200.0, metadata={"help": "default reconstruction weight (w2)"})
-    noise_samples: int = field(
-        default=1, metadata={"help": "default noise draws averaged per frame"}
-    )
-    variant: Literal["paper", "rec", "contrastive"] = field(
-        default="paper",
-        metadata={
-            "help": "default reward variant: paper (the paper's weighted sum), rec "
-            "(symlog(w_rec*rec)), contrastive (symlog(w_rec*(rec-rec_negative)); requests "
-            "must then send a negative_prompt, or the server has --negative-prompt)"
-        },
-    )
-    negative_prompt: str | None = field(
-        default=None,
-        metadata={"help": "default negative prompt for contrastive requests that send none"},
-    )
-    max_request_frames: int = field(default=256, metadata={"help": "frames per request"})
-    max_frame_side: int = field(default=2048, metadata={"help": "pixels per frame side"})
-    max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
-    threads: int = field(default=64, metadata={"help": "gRPC worker threads"})
-    warmup: bool = field(default=True, metadata={"help": "score a dummy batch before SERVING"})
-    token: str | None = field(
-        default=None,
-        repr=False,
-        metadata={
-            "help": "shared bearer token that scoring needs on both protocols (health stays "
-            "open); unset: read TADPOLE_TOKEN, which unlike a flag does not show in ps"
-        },
-    )
-    tls_cert: str | None = field(
-        default=None, metadata={"help": "PEM certificate chain: serve gRPC and HTTP over TLS"}
-    )
-    tls_key: str | None = field(default=None, metadata={"help": "PEM private key for --tls-cert"})
-
-    @property
-    def limits(self) -> Limits:
-        return Limits(
-            max_request_frames=self.max_request_frames, max_frame_side=self.max_frame_side
-        )
-
-    @property
-    def defaults(self) -> Defaults:
-        return Defaults(
-            noise_range=self.noise_range,
-            w_align=self.w_align,
-            w_rec=self.w_rec,
-            noise_samples=self.noise_samples,
-            variant=self.variant,
-            negative_prompt=self.negative_prompt,
-        )
-
-    @property
-    def max_message_bytes(self) -> int:
-        return int(self.max_message_mb * 1024 * 1024)
 
 
 def build_scorer(config: ServeConfig) -> Scorer:

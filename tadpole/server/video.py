@@ -29,17 +29,13 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from tadpole.common.defaults import MOTION_ADAPTER as MOTION_ADAPTER
+from tadpole.common.defaults import UNCOND_PROMPT_VIDEO as UNCOND_PROMPT_VIDEO
+from tadpole.common.defaults import VIDEO_BASE_MODEL as VIDEO_BASE_MODEL
 from tadpole.server.models import DType, resolve_device, resolve_dtype, resolve_model_dir
 from tadpole.server.reward import W_ALIGN, W_REC, PredictionType, align_rec, combine, to_epsilon
 from tadpole.server.scorer import NOISE_RANGE_VIDEO, FrameTerms, ScorerInfo, draw_frame_noise
 from tadpole.server.windows import SlidingWindowReward, Window, window_schedule
-
-UNCOND_PROMPT_VIDEO = "bad quality, worse quality"
-"""AnimateDiff's negative prompt, the unconditional text of Video-TADPoLe."""
-VIDEO_BASE_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
-"""The default SD 1.5-class base pipeline (Hub id, loaded from the local cache only)."""
-MOTION_ADAPTER = "guoyww/animatediff-motion-adapter-v1-5-2"
-"""The default AnimateDiff motion adapter (paper: AnimateDiff v2 on SD 1.5)."""
 
 _FRAME_STREAM, _WINDOW_STREAM = 0, 1  # seed-derivation tags
 

@@ -33,15 +33,12 @@ import grpc
 import numpy as np
 import torch
 
+from tadpole.common.serve_config import VideoServeConfig
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
 from tadpole.server.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import MAX_WEIGHT, InvalidRequest, Limits
-from tadpole.server.reward import W_ALIGN, W_REC
-from tadpole.server.scorer import NOISE_RANGE_VIDEO, FrameTerms, ScorerInfo
+from tadpole.server.scorer import FrameTerms, ScorerInfo
 from tadpole.server.video import (
-    MOTION_ADAPTER,
-    UNCOND_PROMPT_VIDEO,
-    VIDEO_BASE_MODEL,
     ClipScore,
     EncodeJob,
     VideoScorer,
@@ -56,52 +53,6 @@ from tadpole.wire import WireError, decode_frames
 log = logging.getLogger("tadpole.server.video")
 
 VIDEO_SERVICE_NAME = video_pb2.DESCRIPTOR.services_by_name["VideoRewardService"].full_name
-
-
-@dataclass(frozen=True)
-class VideoServeConfig:
-    """The video reward service (Video-TADPoLe): model, sessions, batching, defaults."""
-
-    video_scorer: Literal["off", "mock", "diffusion"] = field(
-        default="off", metadata={"help": "video scorer: off, mock (no model) or diffusion"}
-    )
-    video_model: str = field(
-        default=VIDEO_BASE_MODEL,
-        metadata={"help": "AnimateDiff pipeline folder, or SD 1.5-class base folder / Hub id"},
-    )
-    video_motion_adapter: str | None = field(
-        default=None,
-        metadata={"help": f"MotionAdapter folder or Hub id for a base model ({MOTION_ADAPTER})"},
-    )
-    video_uncond_prompt: str = field(
-        default=UNCOND_PROMPT_VIDEO, metadata={"help": "unconditional (negative) prompt"}
-    )
-    video_max_sessions: int = field(
-        default=32, metadata={"help": "concurrent video sessions (streams) before refusing"}
-    )
-    video_idle_timeout_s: float = field(
-        default=60.0, metadata={"help": "drop a session after this long without a message"}
-    )
-    video_max_window: int = field(default=16, metadata={"help": "largest window size n"})
-    video_max_episode_frames: int = field(
-        default=10_000, metadata={"help": "frames per streamed episode"}
-    )
-    video_max_clip_frames: int = field(default=256, metadata={"help": "frames per ScoreClip"})
-    video_max_batch_frames: int = field(
-        default=64, metadata={"help": "window frames (windows x n) per UNet call"}
-    )
-    video_encode_batch: int = field(default=32, metadata={"help": "frames per VAE call"})
-    video_max_delay_ms: float = field(
-        default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
-    )
-    video_noise_range: tuple[int, int] = field(
-        default=NOISE_RANGE_VIDEO, metadata={"help": "default noise-level range [low, high)"}
-    )
-    video_w_align: float = field(default=W_ALIGN, metadata={"help": "default w_align (w1)"})
-    video_w_rec: float = field(default=W_REC, metadata={"help": "default w_rec (w2)"})
-    video_mock_latency_ms: float = field(
-        default=0.0, metadata={"help": "mock video scorer: simulated model time per pass"}
-    )
 
 
 def build_video_scorer(

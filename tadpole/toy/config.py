@@ -118,5 +118,19 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     add_arguments(parser, EvalRewardConfig)
 
 
+def build_train_parser() -> argparse.ArgumentParser:
+    """`train-toy-model` flags: TrainToyConfig's, with the output folder as the positional DIR."""
+    parser = argparse.ArgumentParser(prog="train-toy-model", description=TrainToyConfig.__doc__)
+    add_train_arguments(parser)
+    return parser
+
+
+def build_eval_parser() -> argparse.ArgumentParser:
+    """`eval-reward` flags: EvalRewardConfig's."""
+    parser = argparse.ArgumentParser(prog="eval-reward", description=EvalRewardConfig.__doc__)
+    add_eval_arguments(parser)
+    return parser
+
+
 def _help(cls: type, name: str) -> str:
     return str(cls.__dataclass_fields__[name].metadata["help"])  # type: ignore[attr-defined]

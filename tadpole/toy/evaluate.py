@@ -37,7 +37,7 @@ import torch
 from tadpole.config import from_args
 from tadpole.server.reward import VARIANTS, RewardVariant, variant_reward
 from tadpole.server.scorer import ScoreJob, Scorer
-from tadpole.toy.config import SWEEP_LEVELS, EvalRewardConfig, add_eval_arguments
+from tadpole.toy.config import SWEEP_LEVELS, EvalRewardConfig, add_eval_arguments, build_eval_parser
 
 __all__ = ["EvalRewardConfig", "add_eval_arguments", "evaluate", "main", "run", "score_variants"]
 
@@ -334,9 +334,7 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: `python -m tadpole.toy.evaluate [--model DIR] [flags]`."""
-    parser = argparse.ArgumentParser(prog="eval-reward", description=EvalRewardConfig.__doc__)
-    add_eval_arguments(parser)
-    return run(parser.parse_args(argv))
+    return run(build_eval_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

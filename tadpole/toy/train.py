@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from tadpole.config import from_args
-from tadpole.toy.config import TrainToyConfig, add_train_arguments
+from tadpole.toy.config import TrainToyConfig, add_train_arguments, build_train_parser
 
 __all__ = ["TrainToyConfig", "add_train_arguments", "main", "run", "train"]
 
@@ -268,9 +268,7 @@ def reproduce_command(config: TrainToyConfig, steps: int) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags of TrainToyConfig, with the output folder as the positional DIR."""
-    parser = argparse.ArgumentParser(prog="train-toy-model", description=TrainToyConfig.__doc__)
-    add_train_arguments(parser)
-    return parser
+    return build_train_parser()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,22 @@
+"""The paper's defaults that configs, clients and the server share (no heavy imports here)."""
+
+from __future__ import annotations
+
+W_ALIGN = 2000.0
+"""Default weight of the alignment term (paper: w1)."""
+W_REC = 200.0
+"""Default weight of the reconstruction term (paper: w2)."""
+
+NOISE_RANGE_IMAGE = (400, 500)
+"""Default noise-level range [low, high) for image goal tasks (paper; Meta-World too)."""
+NOISE_RANGE_VIDEO = (500, 600)
+"""Noise-level range for Video-TADPoLe."""
+
+IMAGE_MODEL = "stabilityai/stable-diffusion-2-1-base"
+"""The default image model (Hub id, loaded from the local cache only)."""
+UNCOND_PROMPT_VIDEO = "bad quality, worse quality"
+"""AnimateDiff's negative prompt, the unconditional text of Video-TADPoLe."""
+VIDEO_BASE_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
+"""The default SD 1.5-class base pipeline (Hub id, loaded from the local cache only)."""
+MOTION_ADAPTER = "guoyww/animatediff-motion-adapter-v1-5-2"
+"""The default AnimateDiff motion adapter (paper: AnimateDiff v2 on SD 1.5)."""
