@@ -7,25 +7,26 @@ Installs light: numpy, grpcio and protobuf only (no torch, diffusers or MuJoCo).
         result = client.score(frames, "a person standing")   # frames: (H,W,3) or (N,H,W,3)
         result.rewards, result.align, result.rec               # numpy arrays, one per frame
 
-Every call has a deadline. UNAVAILABLE is retried by gRPC's own retry policy (capped
-exponential backoff with jitter); several addresses are balanced round-robin. Batches larger
+Every call has a deadline. Transient failures (UNAVAILABLE, RESOURCE_EXHAUSTED, ABORTED) are
+retried by gRPC's own retry policy (capped exponential backoff with jitter), never INTERNAL or
+UNKNOWN; `retry=False` turns that off for a caller with its own retry loop (see
+`tadpole.common.channels`). Several addresses are balanced round-robin. Batches larger
 than the server's per-request limits are split, the parts sent concurrently and the results
 joined in order. `token=` sends `authorization: Bearer <token>` with every call; `tls=True`
 verifies the server against the system roots, `tls="ca.pem"` against that CA file.
+Video sessions (`client.video_session`, `client.score_clip`) run on the same channel with the
+same credentials, retry policy and token.
 
-`TadpoleReward` and `TadpoleVectorReward`, the Gymnasium wrappers, are importable from here too
-(they load gymnasium only when first used; see `tadpole.gym`).
+`TadpoleReward`, `TadpoleVectorReward` and `TadpoleVideoReward`, the Gymnasium wrappers, are
+importable from here too (loaded from `tadpole.gym` on first use, so the client installs
+without gymnasium; `tadpole.gym` imports only `tadpole.common`, never this module).
 """
 
 from __future__ import annotations
 
 import asyncio
-import json
-import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import grpc
@@ -33,11 +34,24 @@ import numpy as np
 from grpc import aio
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from tadpole.common.channels import (
+    RETRYABLE,
+    SERVICE,
+    Tls,
+    auth_metadata,
+    channel_credentials,
+    channel_options,
+    channel_target,
+)
+from tadpole.common.scoring import RewardResult, Seeds
+from tadpole.common.wire import as_frame_batch
 from tadpole.protos import reward_pb2, reward_pb2_grpc
-from tadpole.wire import as_frame_batch
+from tadpole.video_client import ClipResult, VideoSession, score_clip
 
 __all__ = [
+    "RETRYABLE",
     "AsyncRewardClient",
+    "ClipResult",
     "RewardClient",
     "RewardResult",
     "build_request",
@@ -47,106 +61,8 @@ __all__ = [
     "join_results",
 ]
 
-SERVICE = "tadpole.v1.RewardService"
-
-Tls = bool | str | os.PathLike[str]
-"""False: plaintext; True: TLS against the system roots; a path: TLS against that CA file."""
-
-Seeds = Sequence[int] | np.ndarray | None
-
-_SERVICE_CONFIG = {
-    "loadBalancingConfig": [{"round_robin": {}}],
-    "methodConfig": [
-        {
-            "name": [{"service": SERVICE}, {"service": "tadpole.v1.VideoRewardService"}],
-            "waitForReady": True,
-            "retryPolicy": {
-                "maxAttempts": 5,
-                "initialBackoff": "0.1s",
-                "maxBackoff": "2s",
-                "backoffMultiplier": 2,
-                "retryableStatusCodes": ["UNAVAILABLE"],
-            },
-        }
-    ],
-}
-
 REQUEST_HEADROOM_BYTES = 4096
 """Room left in each message for the non-frame fields (prompt, shape, seeds)."""
-
-
-@dataclass(frozen=True)
-class RewardResult:
-    """Per-frame results, each (N,); `rec_negative` only for the contrastive variant, else (0,)."""
-
-    rewards: np.ndarray
-    align: np.ndarray
-    rec: np.ndarray
-    seeds: np.ndarray
-    timesteps: np.ndarray
-    rec_negative: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
-
-
-def channel_target(addresses: str | Sequence[str]) -> str:
-    """One gRPC target for one address, a DNS name, or a list (or comma list) of IP:port
-    addresses. A target with a scheme (`dns:///...`, `ipv4:...`) is used as it is."""
-    if isinstance(addresses, str):
-        if "," not in addresses or addresses.split(":", 1)[0] in ("dns", "ipv4", "ipv6", "unix"):
-            return addresses
-        addresses = [a.strip() for a in addresses.split(",") if a.strip()]
-    addresses = list(addresses)
-    if len(addresses) == 1:
-        return addresses[0]
-    if not addresses:
-        raise ValueError("no server addresses given")
-    hosts = [a.rsplit(":", 1)[0] for a in addresses]
-    if all(h.startswith("[") for h in hosts):
-        return "ipv6:" + ",".join(addresses)
-    if all(h.replace(".", "").isdigit() or h == "localhost" for h in hosts):
-        return "ipv4:" + ",".join(a.replace("localhost", "127.0.0.1") for a in addresses)
-    raise ValueError(
-        "several addresses must all be IP:port literals; for host names, give one DNS name "
-        f"that resolves to every server (round-robin applies). Got {addresses}"
-    )
-
-
-def channel_options(max_message_bytes: int) -> list[tuple[str, object]]:
-    """Channel options shared by the sync and async clients.
-
-    Reconnects back off from 0.25 s to at most 5 s (gRPC's default cap is 120 s), so a client
-    finds a restarted server within seconds, not minutes.
-    """
-    return [
-        ("grpc.service_config", json.dumps(_SERVICE_CONFIG)),
-        ("grpc.enable_retries", 1),
-        ("grpc.max_send_message_length", max_message_bytes),
-        ("grpc.max_receive_message_length", max_message_bytes),
-        ("grpc.initial_reconnect_backoff_ms", 250),
-        ("grpc.max_reconnect_backoff_ms", 5000),
-    ]
-
-
-def channel_credentials(tls: Tls) -> grpc.ChannelCredentials | None:
-    """TLS credentials for `tls` (see `Tls`), or None for a plaintext channel."""
-    if isinstance(tls, bool):
-        return grpc.ssl_channel_credentials() if tls else None
-    path = Path(tls)
-    try:
-        roots = path.read_bytes()
-    except OSError as e:
-        raise ValueError(f"cannot read the TLS CA file {path}: {e.strerror or e}") from None
-    if b"-----BEGIN CERTIFICATE-----" not in roots:
-        raise ValueError(f"the TLS CA file {path} holds no PEM certificate")
-    return grpc.ssl_channel_credentials(root_certificates=roots)
-
-
-def auth_metadata(token: str | None) -> tuple[tuple[str, str], ...]:
-    """The call metadata that carries `token` (none without one)."""
-    if token is None:
-        return ()
-    if not token or not token.isascii() or not token.isprintable() or token != token.strip():
-        raise ValueError("token must be non-empty printable ASCII without surrounding spaces")
-    return (("authorization", f"Bearer {token}"),)
 
 
 def build_request(
@@ -217,13 +133,22 @@ class _ClientBase:
         tls: Tls = False,
         timeout_s: float = 30.0,
         max_message_bytes: int = 64 * 1024 * 1024,
+        retry: bool = True,
+        max_reconnect_backoff_s: float = 5.0,
     ):
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        if max_reconnect_backoff_s <= 0:
+            raise ValueError(
+                f"max_reconnect_backoff_s must be positive, got {max_reconnect_backoff_s}"
+            )
         self.timeout_s = timeout_s
         self.max_message_bytes = max_message_bytes
+        self.retry = retry
         self.target = channel_target(addresses)
-        self._options = channel_options(max_message_bytes)
+        self._options = channel_options(
+            max_message_bytes, retry=retry, max_reconnect_backoff_s=max_reconnect_backoff_s
+        )
         self._credentials = channel_credentials(tls)
         self._metadata = auth_metadata(token)
         self._limits: reward_pb2.Limits | None = None
@@ -328,12 +253,27 @@ class RewardClient(_ClientBase):
             for call in calls:
                 call.cancel()  # a no-op for finished calls; drops the rest after an error
 
-    def video_session(self, prompt: str, n: int, stride: int, **kwargs):
-        """A streaming Video-TADPoLe session on this client's channel: send each frame once,
-        get per-step rewards as they become final (see `tadpole.video_client.VideoSession`)."""
-        from tadpole.video_client import video_session
+    @property
+    def metadata(self) -> tuple[tuple[str, str], ...]:
+        """The call metadata every call of this client sends (the bearer token, if any)."""
+        return self._metadata
 
-        return video_session(self.channel, prompt, n, stride, **kwargs)
+    def video_session(self, prompt: str, n: int, stride: int, **options: Any) -> VideoSession:
+        """A streaming Video-TADPoLe session on this client's channel, with its credentials,
+        retry policy and token: send each frame once, get per-step rewards as they become
+        final. `options` are `VideoSession`'s (seed, episode_length, noise_range, ...)."""
+        options.setdefault("timeout_s", None)
+        return VideoSession(self.channel, prompt, n, stride, metadata=self._metadata, **options)
+
+    def score_clip(
+        self, frames: np.ndarray, prompt: str, n: int, stride: int, **options: Any
+    ) -> ClipResult:
+        """Scores a recorded episode (T, H, W, 3) in one call: one reward per step, the same
+        as streaming it with the same seed (see `tadpole.video_client.score_clip`)."""
+        options.setdefault("timeout_s", self.timeout_s)
+        return score_clip(
+            self.channel, frames, prompt, n, stride, metadata=self._metadata, **options
+        )
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         """Block until the server's health check says SERVING."""
@@ -442,7 +382,9 @@ class AsyncRewardClient(_ClientBase):
 
 
 def __getattr__(name: str) -> Any:
-    """The Gymnasium wrappers, imported on first use (gymnasium is an optional dependency)."""
+    """The Gymnasium wrappers, imported on first use (gymnasium is an optional dependency).
+
+    One way only: `tadpole.gym` imports `tadpole.common`, never this module."""
     if name in ("TadpoleReward", "TadpoleVectorReward", "TadpoleVideoReward"):
         import importlib
 

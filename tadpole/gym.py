@@ -21,31 +21,19 @@ the N sub-env frames (e.g. `SyncVectorEnv` of rgb_array envs): one request per s
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
-from typing import Any, Literal, Protocol, SupportsFloat
+from collections.abc import Mapping
+from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from PIL import Image
 
-from tadpole.client import RewardResult
+from tadpole.common.scoring import FrameScorer, RewardResult
 
 Mode = Literal["replace", "add"]
 Camera = int | str
 Size = int | tuple[int, int]
-
-
-class FrameScorer(Protocol):
-    """What the wrappers call: `RewardClient` fits (or anything with its `score`)."""
-
-    def score(
-        self,
-        frames: np.ndarray,
-        prompt: str,
-        seeds: Sequence[int] | np.ndarray | None = None,
-        **options: Any,
-    ) -> RewardResult: ...
 
 
 def frame_seed(seed: int, index: int, episode: int, step: int) -> int:

@@ -2,8 +2,9 @@
 
 Installs light: numpy, grpcio and protobuf only.
 
-    from tadpole.video_client import VideoSession
-    with VideoSession("127.0.0.1:50051", "a person walking", n=4, stride=2) as s:
+    from tadpole.client import RewardClient
+    client = RewardClient("127.0.0.1:50051", token=..., tls=...)
+    with client.video_session("a person walking", n=4, stride=2) as s:
         for frame in frames:            # each frame once, as it is rendered after a step
             finals = s.send(frame)      # [(step, reward), ...] that became final so far
         finals += s.end()               # the rest: every step is final now
@@ -15,6 +16,11 @@ steps). `send` does not wait for the server unless `wait=True` (or `max_in_fligh
 are unanswered); a server error (a bad frame,
 an idle session) is raised by the next `send` or `end` as the grpc.RpcError it came with.
 `score_clip` scores a recorded episode in one call, with the same rewards for the same seed.
+
+A session made by `RewardClient.video_session` (or `client.score_clip`) runs on that client's
+channel with its credentials, retry policy and bearer token. Given an address instead, a
+session opens its own channel with the same settings (`token=`, `tls=`); given a bare
+`grpc.Channel`, it sends `metadata=` with the call.
 """
 
 from __future__ import annotations
@@ -23,12 +29,22 @@ import queue
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import grpc
 import numpy as np
 
+from tadpole.common.channels import (
+    Tls,
+    auth_metadata,
+    channel_credentials,
+    channel_options,
+    channel_target,
+)
+from tadpole.common.wire import WireError, as_frame_batch
 from tadpole.protos import video_pb2, video_pb2_grpc
-from tadpole.wire import WireError, as_frame_batch
+
+Metadata = Sequence[tuple[str, str]]
 
 Final = tuple[int, float]
 """(step, reward): a step whose reward is final."""
@@ -36,26 +52,47 @@ Final = tuple[int, float]
 _DONE = object()
 
 
-def _channel(channel_or_address: grpc.Channel | str, max_message_bytes: int):
-    """(channel, owned): a given channel, or a new insecure one to an address."""
-    if isinstance(channel_or_address, str):
-        options = [
-            ("grpc.max_send_message_length", max_message_bytes),
-            ("grpc.max_receive_message_length", max_message_bytes),
-        ]
-        return grpc.insecure_channel(channel_or_address, options=options), True
-    return channel_or_address, False
+def _channel(
+    target: grpc.Channel | str,
+    max_message_bytes: int,
+    metadata: Metadata,
+    token: str | None,
+    tls: Tls,
+) -> tuple[grpc.Channel, tuple[tuple[str, str], ...], bool]:
+    """(channel, metadata, owned): a given channel, or a new one to an address with the
+    client's options (retry policy), credentials and token."""
+    extra = auth_metadata(token)
+    if isinstance(target, str):
+        options = channel_options(max_message_bytes)
+        credentials = channel_credentials(tls)
+        address = channel_target(target)
+        if credentials is None:
+            channel = grpc.insecure_channel(address, options=options)
+        else:
+            channel = grpc.secure_channel(address, credentials, options)
+        return channel, (*metadata, *extra), True
+    if tls:
+        raise ValueError("tls= is for an address; a given channel has its own credentials")
+    return target, (*metadata, *extra), False
 
 
-def _set_common(message, seed, noise_range, w_align, w_rec) -> None:
+def _set_common(message: Any, seed: int | None, options: dict[str, Any]) -> None:
+    """Sets the session's seed and reward options (each unset keeps the server default)."""
     if seed is not None:
         message.seed = int(seed)
-    if noise_range is not None:
-        message.noise_range.low, message.noise_range.high = (int(v) for v in noise_range)
-    if w_align is not None:
-        message.w_align = float(w_align)
-    if w_rec is not None:
-        message.w_rec = float(w_rec)
+    fields = message.DESCRIPTOR.fields_by_name
+    for name, value in options.items():
+        if value is None:
+            continue
+        if name not in fields:
+            raise ValueError(
+                f"this server contract has no video option {name!r} "
+                f"(known: {', '.join(sorted(fields))})"
+            )
+        if name == "noise_range":
+            message.noise_range.low, message.noise_range.high = (int(v) for v in value)
+        else:
+            setattr(message, name, value)
 
 
 def _one_frame(frame: np.ndarray) -> np.ndarray:
@@ -71,34 +108,39 @@ class VideoSession:
 
     def __init__(
         self,
-        channel_or_address: grpc.Channel | str,
+        target: grpc.Channel | str,
         prompt: str,
         n: int,
         stride: int,
         *,
         episode_length: int | None = None,
         seed: int | None = None,
-        noise_range: tuple[int, int] | None = None,
-        w_align: float | None = None,
-        w_rec: float | None = None,
         timeout_s: float | None = None,
         max_in_flight: int = 64,
         max_message_bytes: int = 64 * 1024 * 1024,
+        metadata: Metadata = (),
+        token: str | None = None,
+        tls: Tls = False,
+        **options: Any,
     ):
+        """`options`: the reward settings the server takes (`noise_range`, `w_align`,
+        `w_rec`, and `variant`, `negative_prompt`, ... where video.proto has them)."""
         if max_in_flight < 1:
             raise ValueError(f"max_in_flight must be at least 1, got {max_in_flight}")
         self.max_in_flight = max_in_flight
         """Frames sent but not yet answered before `send` waits (bounds client memory)."""
-        self._channel, self._owned = _channel(channel_or_address, max_message_bytes)
         start = video_pb2.VideoStart(
             prompt=prompt, window=n, stride=stride, episode_length=episode_length or 0
         )
-        _set_common(start, seed, noise_range, w_align, w_rec)
+        _set_common(start, seed, options)
+        self._channel, metadata, self._owned = _channel(
+            target, max_message_bytes, metadata, token, tls
+        )
         self._outbox: queue.Queue = queue.Queue()
         self._outbox.put(video_pb2.VideoRequest(start=start))
         self._inbox: queue.Queue = queue.Queue()
         stub = video_pb2_grpc.VideoRewardServiceStub(self._channel)
-        self._call = stub.ScoreVideo(self._requests(), timeout=timeout_s)
+        self._call = stub.ScoreVideo(self._requests(), timeout=timeout_s, metadata=metadata)
         self._reader = threading.Thread(target=self._read, name="tadpole-video-client", daemon=True)
         self._reader.start()
         self._started: video_pb2.VideoStarted | None = None
@@ -217,9 +259,9 @@ class VideoSession:
 
 
 def video_session(
-    channel: grpc.Channel | str, prompt: str, n: int, stride: int, **kwargs
+    channel: grpc.Channel | str, prompt: str, n: int, stride: int, **kwargs: Any
 ) -> VideoSession:
-    """A VideoSession on an existing channel (what `RewardClient.video_session` returns)."""
+    """A VideoSession on a channel or address (`RewardClient.video_session` is the usual way)."""
     return VideoSession(channel, prompt, n, stride, **kwargs)
 
 
@@ -234,19 +276,23 @@ class ClipResult:
 
 
 def score_clip(
-    channel_or_address: grpc.Channel | str,
+    target: grpc.Channel | str,
     frames: np.ndarray,
     prompt: str,
     n: int,
     stride: int,
     *,
     seed: int | None = None,
-    noise_range: tuple[int, int] | None = None,
-    w_align: float | None = None,
-    w_rec: float | None = None,
     timeout_s: float = 60.0,
+    metadata: Metadata = (),
+    token: str | None = None,
+    tls: Tls = False,
+    **options: Any,
 ) -> ClipResult:
-    """Score a recorded episode (T, H, W, 3) in one call: one reward per frame."""
+    """Score a recorded episode (T, H, W, 3) in one call: one reward per frame.
+
+    `options` as for `VideoSession`; `client.score_clip(...)` uses a client's channel and token.
+    """
     batch = as_frame_batch(frames)
     request = video_pb2.ScoreClipRequest(
         prompt=prompt,
@@ -255,11 +301,11 @@ def score_clip(
         window=n,
         stride=stride,
     )
-    _set_common(request, seed, noise_range, w_align, w_rec)
-    channel, owned = _channel(channel_or_address, 64 * 1024 * 1024)
+    _set_common(request, seed, options)
+    channel, metadata, owned = _channel(target, 64 * 1024 * 1024, metadata, token, tls)
     try:
         stub = video_pb2_grpc.VideoRewardServiceStub(channel)
-        response = stub.ScoreClip(request, timeout=timeout_s)
+        response = stub.ScoreClip(request, timeout=timeout_s, metadata=metadata)
     finally:
         if owned:
             channel.close()
