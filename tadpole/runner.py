@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import ctypes
 import dataclasses
 import json
 import os
@@ -30,10 +29,13 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from tadpole.common import lifeline
+from tadpole.common.threads import ThreadBudget, budget_for, env_for, parse_budget
 from tadpole.config import add_arguments, from_args
 
 TOY_MODEL = Path(__file__).resolve().parent / "models" / "toy-cartpole"
@@ -53,7 +55,13 @@ class RunConfig:
     prompt: str | None = field(
         default=None, metadata={"help": "text prompt (unset: the scorer's or task's default)"}
     )
-    steps: int = field(default=2000, metadata={"help": "environment (agent) steps to train for"})
+    steps: int | None = field(
+        default=None,
+        metadata={
+            "help": "environment (agent) steps to train for (unset: the TD-MPC preset's "
+            "train_steps; cpu-small: 2000)"
+        },
+    )
     scorer: Literal["auto", "mock", "diffusion"] = field(
         default="auto",
         metadata={
@@ -101,8 +109,12 @@ class RunConfig:
     render_quality: Literal["paper", "fast"] | None = field(
         default=None, metadata={"help": "render quality (unset: fast on CPU, paper on GPU)"}
     )
-    eval_every: int = field(
-        default=10, metadata={"help": "an evaluation episode every N training episodes"}
+    threads: str = field(
+        default="auto",
+        metadata={
+            "help": "CPU threads per process by role, e.g. server=1,learner=1,actor=1 (torch, "
+            "OpenMP and BLAS; auto: from the cores available and the processes sharing them)"
+        },
     )
     checkpoint_every: int = field(
         default=1000, metadata={"help": "learner checkpoint every N env steps"}
@@ -152,6 +164,7 @@ class Plan:
     variant: str | None = None  # None: the server's default (the paper's formula)
     negative_prompt: str | None = None
     incarnation: int = 0  # bumped on every resume: actor ids stay unique across restarts
+    eval_episodes: int = 1  # the TD-MPC config's: the final evaluation's episodes
 
 
 def _has_cuda() -> bool:
@@ -217,7 +230,13 @@ def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
     if model == str(TOY_MODEL) and variant is None:  # what the toy model is good at (issue 8)
         prompt = prompt or TOY_PROMPT
         variant, negative = "contrastive", negative or TOY_NEGATIVE_PROMPT
+    tdmpc = tdmpc_config(config, preset)  # refuses bad --set items before anything starts
+    if config.steps is None:
+        config = dataclasses.replace(config, steps=tdmpc.train_steps)
+    if config.threads != "auto":  # a bad --threads fails here, in one line
+        parse_budget(config.threads, budget_for(1, 1))
     return Plan(
+        eval_episodes=tdmpc.eval_episodes,
         config=dataclasses.asdict(config),
         scorer=scorer,
         model=model,
@@ -232,6 +251,14 @@ def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
     )
 
 
+def tdmpc_config(config: RunConfig, preset: str) -> Any:
+    """The learner's TD-MPC config for this run (the preset with the --set overrides):
+    the runner reads train_steps and eval_episodes from it. ValueError for a bad --set."""
+    from tadpole.learner.config import LearnConfig
+
+    return LearnConfig(task=config.task, preset=preset or None, set=list(config.set)).tdmpc()
+
+
 def default_action_repeat(task: str) -> int | None:
     """TD-MPC's cartpole setting is 8; other tasks keep their own (None)."""
     return 8 if task.startswith("cartpole-") else None
@@ -240,21 +267,28 @@ def default_action_repeat(task: str) -> int | None:
 # --- processes -----------------------------------------------------------------------------
 
 
-def _die_with_parent() -> None:
-    """Runs in the child before exec: SIGTERM it when the parent dies (Linux)."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    os.setpgrp()  # a terminal's Ctrl-C reaches the runner only; it stops children in order
-
-
 class Child:
-    """One supervised process with its log file and (optional) port file."""
+    """One supervised process with its log file and (optional) port file.
 
-    def __init__(self, name: str, argv: list[str], run_dir: Path, port_file: Path | None = None):
+    Its argv is built from the run's config by `build(child)` at every start, so a restart
+    gets the same port it had (`bound_port`) or, for an actor, a new id (`restarts`). It is
+    started with no Python between fork and exec (gRPC threads live in this process): in its
+    own process group (a terminal's Ctrl-C reaches the runner only; it stops children in
+    order), through `tadpole.common.lifeline`, which gives it SIGTERM if the runner dies.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        build: Callable[[Child], list[str]],
+        run_dir: Path,
+        port_file: Path | None = None,
+        env: dict[str, str] | None = None,
+    ):
         self.name = name
-        self.argv = argv
+        self.build = build
+        self.argv: list[str] = []
+        self.env = dict(env or {})
         self.log_path = run_dir / "logs" / f"{name}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.port_file = port_file
@@ -267,22 +301,19 @@ class Child:
         self.terminated = False
         if self.port_file is not None:
             self.port_file.unlink(missing_ok=True)
+        self.argv = self.build(self)
         log = open(self.log_path, "ab")  # noqa: SIM115 - the child holds it
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", **self.env}
         self.proc = subprocess.Popen(
-            self.argv, stdout=log, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent
-        )
+            lifeline.wrap(self.argv), stdout=log, stderr=subprocess.STDOUT, env=env,
+            process_group=0, close_fds=True,
+        )  # fmt: skip
         log.close()
         (self.log_path.parent / f"{self.name}.pid").write_text(f"{self.proc.pid}\n")
 
     def restart(self) -> None:
         """Start again after an unexpected exit: on the same port, or as a new actor id."""
         self.restarts += 1
-        if self.bound_port and "--port" in self.argv:
-            self.argv[self.argv.index("--port") + 1] = str(self.bound_port)
-        if "--actor-id" in self.argv:  # a new actor id: its unsent episodes died with it
-            i = self.argv.index("--actor-id") + 1
-            self.argv[i] = f"{self.argv[i].split('~')[0]}~{self.restarts}"
         self.start()
 
     def port(self, timeout_s: float) -> int:
