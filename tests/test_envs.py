@@ -37,6 +37,7 @@ PAPER_TASKS = [
 
 def _physics_state(env: envs.TadpoleEnv) -> np.ndarray:
     """Returns the dm_control physics state (time, qpos, qvel, act) of a dm_control-backed env."""
+    assert isinstance(env.sim, envs.DmControlSim)
     physics = env.sim.env.physics
     return np.concatenate([[physics.data.time], physics.get_state()])
 
@@ -114,7 +115,7 @@ def test_episode_is_300_sim_steps_and_150_agent_steps(name: str) -> None:
         assert steps == 150 and env.sim_steps == 300
         assert truncated == [False] * 149 + [True] and not any(terminated)
         with pytest.raises(RuntimeError, match="reset"):
-            env.step(np.zeros(env.action_space.shape))
+            env.step(np.zeros(env.sim.action_dim))
     finally:
         env.close()
 
@@ -175,10 +176,25 @@ def test_humanoid_scene_has_grass_below_and_sky_above() -> None:
         frame = env.render().astype(int)  # (96, 96, 3)
     finally:
         env.close()
-    r, g, b = np.moveaxis(frame[:12], -1, 0)  # top band: sky
-    assert np.mean((b > r + 40) & (b > g)) > 0.95
+    r, g, b = np.moveaxis(frame[:12], -1, 0)  # top band: blue sky and white clouds
+    assert np.mean(b >= r) > 0.95 and np.mean(b > r + 40) > 0.3 and frame[:12].mean() > 120
     r, g, b = np.moveaxis(frame[-12:], -1, 0)  # bottom band: grass (the body stands in between)
     assert np.mean((g > r + 20) & (g > b + 20)) > 0.8
+
+
+@pytest.mark.parametrize("name", ["humanoid-walk", "dog-trot"])
+def test_floor_is_the_authors_tinted_grass_material(name: str) -> None:
+    env = envs.make_env(name, render_size=16)  # paper quality: reflectance as the model has it
+    try:
+        model = env.sim.model
+        mat = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "tadpole_grass")
+        floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        assert model.geom_matid[floor] == mat
+        np.testing.assert_allclose(model.mat_rgba[mat], [0.8, 0.9, 0.8, 1.0], rtol=1e-6)
+        assert model.mat_specular[mat] == 1.0 and model.mat_shininess[mat] == 1.0
+        assert model.mat_reflectance[mat] == 0.0
+    finally:
+        env.close()
 
 
 def test_gt_reward_is_the_unchanged_suite_reward() -> None:
@@ -192,6 +208,7 @@ def test_gt_reward_is_the_unchanged_suite_reward() -> None:
         for _ in range(10):
             _, reward, _, _, info = env.step(env.action_space.sample())
             assert info["gt_reward"] == reward
+            assert isinstance(env.sim, envs.DmControlSim)
             assert info["gt_reward"] == pytest.approx(reference.get_reward(env.sim.env.physics))
             rewards.append(reward)
         assert "success" not in info and len(set(rewards)) > 1
@@ -242,15 +259,24 @@ def test_metaworld_frame_is_the_right_way_up() -> None:
         env.close()
     assert frame.shape == (96, 96, 3) and frame.dtype == np.uint8
     np.testing.assert_array_equal(frame, raw[::-1])
-    # Right way up, the top of the frame is the plain grey backdrop above the floor, and the
-    # bottom is busy (table legs, the robot's pedestal); upside down it is the other way round.
-    assert frame[:10].std(axis=(0, 1)).max() < 2  # one flat colour
-    assert frame[-10:].std(axis=(0, 1)).min() > 20
+    # Right way up, the top left of the frame is the plain grey backdrop behind the table, and
+    # the bottom is busy (the wooden table top); upside down it is the other way round.
+    assert frame[:10, :48].std(axis=(0, 1)).max() < 2  # one flat colour
+    assert frame[-10:].std(axis=(0, 1)).min() > 15
 
 
-def test_metaworld_episode_success_and_fixed_start_per_seed() -> None:
+AUTHORS_CORNER2_POS = (0.75, 0.075, 0.7)  # the authors move corner2 here, orientation kept
+
+
+def _metaworld_placement(env: envs.TadpoleEnv) -> np.ndarray:
+    """Returns the object and goal positions of the current Meta-World episode."""
+    assert isinstance(env.sim, envs.MetaWorldSim)
+    mw = env.sim.env
+    return np.concatenate([mw._get_pos_objects(), mw._target_pos])
+
+
+def test_metaworld_episode_has_200_steps_and_reports_success() -> None:
     env = envs.make_env("mw-drawer-close", seed=0, render_size=32, render_quality="fast")
-    other = envs.make_env("mw-drawer-close", seed=1, render_size=32, render_quality="fast")
     try:
         assert env.max_episode_steps == 200 and env.success_bonus == 2.0
         assert env.default_prompt == "closing a drawer"
@@ -260,15 +286,96 @@ def test_metaworld_episode_success_and_fixed_start_per_seed() -> None:
         assert info["success"] in (0.0, 1.0) and info["gt_reward"] == reward
         steps, terminated, truncated = _rollout(env, seed=2)
         assert steps == 200 and env.sim_steps == 400 and truncated[-1] and not any(terminated)
-        again, _ = env.reset()
-        np.testing.assert_array_equal(again, first)
-        other_first, _ = other.reset()
-        assert not np.array_equal(other_first, first)  # another seed, another placement
-        reseeded, _ = other.reset(seed=0)
-        np.testing.assert_array_equal(reseeded, first)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("name", ["mw-door-open", "mw-soccer"])
+def test_metaworld_placement_is_new_at_every_reset_and_follows_the_seed(name: str) -> None:
+    env = envs.make_env(name, seed=0, render_size=16, render_quality="fast")
+    twin = envs.make_env(name, seed=0, render_size=16, render_quality="fast")
+    other = envs.make_env(name, seed=1, render_size=16, render_quality="fast")
+    try:
+        placements, observations = [], []
+        for _ in range(4):
+            obs, _ = env.reset()
+            placements.append(_metaworld_placement(env))
+            observations.append(obs)
+        for a, b in zip(placements, placements[1:], strict=False):
+            assert np.abs(a - b).max() > 1e-3  # consecutive resets: another placement
+        for placement, obs in zip(placements, observations, strict=True):
+            twin_obs, _ = twin.reset()  # the same seed: the same sequence of placements
+            np.testing.assert_array_equal(_metaworld_placement(twin), placement)
+            np.testing.assert_array_equal(twin_obs, obs)
+        other.reset()
+        assert np.abs(_metaworld_placement(other) - placements[0]).max() > 1e-3
+        other.reset(seed=0)  # re-seeding restarts the sequence
+        np.testing.assert_array_equal(_metaworld_placement(other), placements[0])
+    finally:
+        env.close()
+        twin.close()
         other.close()
+
+
+def test_metaworld_frame_is_mujocos_render_from_corner2_at_the_authors_pose() -> None:
+    import copy
+
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    size = 64
+    env = envs.make_env("mw-door-open", seed=3, render_size=size)  # paper quality
+    stock = ALL_V3_ENVIRONMENTS["door-open-v3"]()  # Meta-World's own model, untouched
+    try:
+        env.reset()
+        for _ in range(3):
+            env.step(env.action_space.sample())
+        frame = env.render()
+        model, data = env.sim.model, env.sim.data
+        corner2 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "corner2")
+        corner4 = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "corner4")
+        assert env.camera == corner2
+        np.testing.assert_array_equal(model.cam_quat[corner2], stock.model.cam_quat[corner2])
+        # In Meta-World v3 the authors' pose is exactly corner4's.
+        np.testing.assert_array_equal(stock.model.cam_pos[corner4], AUTHORS_CORNER2_POS)
+        np.testing.assert_array_equal(stock.model.cam_quat[corner4], stock.model.cam_quat[corner2])
+
+        def reference(cam_pos: np.ndarray, camera: str = "corner2") -> np.ndarray:
+            """MuJoCo's own render of this state with corner2 at ``cam_pos``, flipped upright."""
+            ref_model = copy.deepcopy(model)
+            ref_model.cam_pos[corner2] = cam_pos
+            ref_data = mujoco.MjData(ref_model)
+            ref_data.qpos[:], ref_data.qvel[:] = data.qpos, data.qvel
+            ref_data.mocap_pos[:], ref_data.mocap_quat[:] = data.mocap_pos, data.mocap_quat
+            mujoco.mj_forward(ref_model, ref_data)
+            with mujoco.Renderer(ref_model, size, size) as renderer:
+                renderer.update_scene(ref_data, camera=camera)
+                return renderer.render()[::-1]
+
+        np.testing.assert_array_equal(frame, reference(np.array(AUTHORS_CORNER2_POS)))
+        np.testing.assert_array_equal(frame, reference(stock.model.cam_pos[corner2], "corner4"))
+        default_view = reference(stock.model.cam_pos[corner2])  # Meta-World's wide view
+        assert np.abs(frame.astype(int) - default_view).mean() > 20
+    finally:
+        env.close()
+        stock.close()
+
+
+def test_task_noise_ranges_default_to_the_paper_and_can_be_set() -> None:
+    for name in PAPER_TASKS:
+        assert envs.task_spec(name).noise_range == (400, 500)
+    assert envs.task_spec("cartpole-swingup").noise_range == (400, 500)
+    env = envs.make_env("mw-lever-pull", render_size=16, render_quality="fast")
+    custom = envs.make_env(
+        "mw-lever-pull", render_size=16, render_quality="fast", noise_range=(500, 501)
+    )
+    try:
+        assert env.noise_range == (400, 500) and custom.noise_range == (500, 501)
+    finally:
+        env.close()
+        custom.close()
+    for bad in [(500, 500), (-1, 10), (1.5, 3), (1, 2, 3)]:
+        with pytest.raises(ValueError, match="noise_range"):
+            envs.make_env("cartpole-swingup", noise_range=bad)  # type: ignore[arg-type]
 
 
 # --- plain dm_control suite tasks ------------------------------------------------------------
@@ -321,10 +428,37 @@ def test_textures_are_green_grass_tiling_seamlessly_and_a_blue_sky(tmp_path) -> 
     assert seam < 1.5 * inner
     sky = textures.make_sky(face=16).astype(int)  # (48, 64, 3)
     top = sky[0:16, 16:32].reshape(-1, 3)  # the "U" face
-    assert np.all(top[:, 2] > top[:, 0] + 60)
+    assert np.all(top[:, 2] >= top[:, 0]) and np.mean(top[:, 2] > top[:, 0] + 60) > 0.3
     assets = textures.texture_assets(tmp_path)
     assert set(assets) == {textures.GRASS_FILE, textures.SKY_FILE}
     assert (tmp_path / textures.GRASS_FILE).read_bytes() == assets[textures.GRASS_FILE]
+
+
+def test_sky_has_clouds_a_bright_horizon_and_no_seams() -> None:
+    face = 64
+    sky = textures.make_sky(face=face).astype(float)  # (192, 256, 3)
+    up = sky[0:face, face : 2 * face]  # the "U" face
+    front = sky[face : 2 * face, face : 2 * face]  # "F"
+    left = sky[face : 2 * face, 0:face]  # "L"
+    white = (sky.min(axis=-1) > 200) & (np.ptp(sky, axis=-1) < 30)  # (rows, cols)
+    upper = np.zeros_like(white)
+    upper[0:face, face : 2 * face] = True
+    upper[face : face + face // 2 - 2] = True  # the side faces above the horizon
+    cover = white[upper].mean()
+    assert 0.1 < cover < 0.7  # clouds, and open sky between them
+    clear = ~white & upper  # the sky between the clouds: bright low, deep blue high
+    luminance = sky.mean(axis=-1)
+    near_horizon = clear.copy()
+    near_horizon[: face + face // 2 - 6] = False
+    zenith = np.zeros_like(clear)
+    zenith[face // 2 - 8 : face // 2 + 8, face + face // 2 - 8 : face + face // 2 + 8] = True
+    assert luminance[near_horizon].mean() > luminance[zenith & clear].mean() + 40
+    below = sky[2 * face - face // 4 : 2 * face].reshape(-1, 3)  # under the horizon: ground
+    assert np.all(below[:, 1] > below[:, 2])
+    # One field over the sphere: the edge rows of touching faces agree like neighbouring rows.
+    inner = np.abs(np.diff(front, axis=0)).mean()
+    assert np.abs(up[-1] - front[0]).mean() < 2 * inner
+    assert np.abs(left[:, -1] - front[:, 0]).mean() < 2 * inner
 
 
 def test_gl_backend_keeps_the_users_choice_and_explains_failure(monkeypatch) -> None:

@@ -51,6 +51,10 @@ class TaskSpec:
     episode_steps: int | None  # simulator control steps per episode; None: the suite's own limit
     success_bonus: float  # weight of the sparse success signal added to the text reward
     flipped_cameras: tuple[str, ...] = ()  # cameras whose frames come out upside-down: flipped
+    # Cameras moved to a new position (orientation kept) before rendering, by name.
+    moved_cameras: tuple[tuple[str, tuple[float, float, float]], ...] = ()
+    # Noise-level range [low, high) of the diffusion timestep t the task's frames are scored at.
+    noise_range: tuple[int, int] = (400, 500)
 
 
 # --- task registry --------------------------------------------------------------------------
@@ -68,6 +72,14 @@ _METAWORLD_SUCCESS_BONUS = 2.0
 # Meta-World's corner cameras are rolled upside down (they were made for mujoco-py's bottom-up
 # pixel readout); the authors' frames are these renders flipped vertically.
 _METAWORLD_FLIPPED = ("corner", "corner2", "corner3", "corner4")
+# The authors move corner2 (default pos (1.3, -0.2, 1.1)) closer, keeping its orientation; in
+# Meta-World v3 that is exactly corner4's pose. The default pose's view is much wider.
+_METAWORLD_MOVED = (("corner2", (0.75, 0.075, 0.7)),)
+
+# Noise levels: the paper's image goal-task range, which it reuses for Meta-World (the authors'
+# example commands pass 500 instead). A Meta-World task's range can be set on its own below.
+_IMAGE_NOISE_RANGE = (400, 500)
+_METAWORLD_NOISE_RANGES: Mapping[str, tuple[int, int]] = {}  # task -> range; default: the paper
 
 _TADPOLE_PROMPTS = {
     ("humanoid", "stand"): "a person standing",
@@ -145,6 +157,8 @@ def _metaworld_spec(task: str) -> TaskSpec:
         episode_steps=_METAWORLD_AGENT_STEPS * _DEFAULT_ACTION_REPEAT,
         success_bonus=_METAWORLD_SUCCESS_BONUS,
         flipped_cameras=_METAWORLD_FLIPPED,
+        moved_cameras=_METAWORLD_MOVED,
+        noise_range=_METAWORLD_NOISE_RANGES.get(task, _IMAGE_NOISE_RANGE),
     )
 
 
@@ -196,6 +210,19 @@ def task_spec(name: str) -> TaskSpec:
     raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(list_tasks())}")
 
 
+def check_noise_range(noise_range: Sequence[int]) -> tuple[int, int]:
+    """Returns ``noise_range`` as (low, high); ValueError unless 0 <= low < high, both integers."""
+    values = tuple(noise_range)
+    if len(values) != 2 or not all(
+        isinstance(v, int | np.integer) and not isinstance(v, bool) for v in values
+    ):
+        raise ValueError(f"noise_range must be two integers (low, high), got {noise_range!r}")
+    low, high = int(values[0]), int(values[1])
+    if not 0 <= low < high:
+        raise ValueError(f"noise_range [{low}, {high}) must satisfy 0 <= low < high")
+    return low, high
+
+
 def step_reward(text_reward: float, success: bool | float, bonus: float) -> float:
     """Returns the actor's reward: the dense text reward plus ``bonus`` when the task succeeded."""
     return float(text_reward) + float(bonus) * float(success)
@@ -207,6 +234,9 @@ _FLOOR_HALF_SIZE = 135  # metres; the authors' floor, grass to the horizon
 _GRASS_TILE_M = 2.0  # one grass texture tile per 2 m x 2 m of floor
 # Humanoid: in front of the body, tracking the centre of mass and looking back at it.
 _HUMANOID_FRONT_CAMERA = {"pos": "3 0 0.2", "xyaxes": "0 1 0 -1 0 5", "mode": "trackcom"}
+# The authors' grass material: the texture tinted (0.8, 0.9, 0.8), specular 1, shininess 1, no
+# reflection.
+_GRASS_MATERIAL = {"rgba": "0.8 0.9 0.8 1", "specular": "1", "shininess": "1", "reflectance": "0"}
 # Dog: the suite's y-axis camera, turned slightly (x axis 1 0 0 -> 1 0.1 0), as in the paper.
 _DOG_CAMERA_XYAXES = "1 0.1 0 0 0.6 1"
 _DOG_AZIMUTH = 4.4  # radians; fixed heading: the dog faces (almost) the camera
@@ -239,7 +269,7 @@ def _restyle_scene(root: Any) -> None:
         texture="tadpole_grass",
         texrepeat=repeat,
         texuniform="true",
-        reflectance="0",
+        **_GRASS_MATERIAL,
     )
     floor = xml_tools.find_element(root, "geom", "floor")
     floor.set("material", "tadpole_grass")
@@ -439,10 +469,14 @@ class DmControlSim:
 
 
 class MetaWorldSim:
-    """A single-task Meta-World v3 env behind the ``Sim`` interface; fixed start per seed."""
+    """A single-task Meta-World v3 env behind the ``Sim`` interface; a new placement per reset.
+
+    As in the authors' wrapper, the random vector is unfrozen: every reset draws a new object and
+    goal placement, from the env's own generator, so the placements follow from the seed.
+    """
 
     def __init__(self, env_name: str, seed: int, episode_steps: int) -> None:
-        """Builds ``env_name`` (e.g. "door-open-v3"); ``seed`` draws its object/goal placement."""
+        """Builds ``env_name`` (e.g. "door-open-v3"); ``seed`` seeds its sequence of placements."""
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
         env = ALL_V3_ENVIRONMENTS[env_name]()
@@ -451,11 +485,11 @@ class MetaWorldSim:
         env.__dict__.pop("sawyer_observation_space", None)  # cached; depends on observability
         env._set_task_called = True
         env.seeded_rand_vec = True  # draw placements from env.np_random, not numpy's global RNG
+        env._freeze_rand_vec = False  # a new placement at every reset (the authors' wrapper)
+        env.seed(seed)
         if episode_steps > env.max_path_length:
             env.max_path_length = episode_steps
         self.env = env
-        self._placed = False
-        self._seed = seed
         action_shape = env.action_space.shape
         assert action_shape is not None
         self.action_dim = int(action_shape[0])
@@ -466,15 +500,9 @@ class MetaWorldSim:
         self.data = env.data
 
     def reset(self, seed: int | None) -> np.ndarray:
-        """Starts an episode from this seed's placement; a new ``seed`` draws a new placement."""
+        """Starts an episode at the next placement; a ``seed`` restarts the placement sequence."""
         if seed is not None:
-            self._seed, self._placed = seed, False
-        if not self._placed:  # draw the placement once, then freeze it for every reset
-            self.env.seed(self._seed)
-            self.env._freeze_rand_vec = False
-            self.env.reset()
-            self.env._freeze_rand_vec = True
-            self._placed = True
+            self.env.seed(seed)
         obs, _ = self.env.reset()
         return np.asarray(obs, dtype=np.float64)
 
@@ -509,6 +537,16 @@ def _grow_offscreen_buffer(model: mujoco.MjModel, height: int, width: int) -> No
     """Raises the model's offscreen buffer (visual/global offwidth, offheight) to fit the frames."""
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+
+
+def _move_cameras(
+    model: mujoco.MjModel, moves: Sequence[tuple[str, tuple[float, float, float]]]
+) -> None:
+    """Moves each named camera the model has to its new position; orientations are kept."""
+    for name, pos in moves:
+        cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cam >= 0:
+            model.cam_pos[cam] = pos
 
 
 def _camera_id(model: mujoco.MjModel, camera: CameraRef) -> int:
@@ -579,6 +617,7 @@ class TadpoleEnv(gym.Env[np.ndarray, np.ndarray]):
         height, width = task_spec.render_size
         _apply_render_quality(sim.model, render_quality)
         _grow_offscreen_buffer(sim.model, height, width)
+        _move_cameras(sim.model, task_spec.moved_cameras)
         self.camera = _camera_id(sim.model, task_spec.camera)
         self.cameras = tuple(_camera_id(sim.model, c) for c in cameras)
         flipped = frozenset(
@@ -615,6 +654,11 @@ class TadpoleEnv(gym.Env[np.ndarray, np.ndarray]):
         return math.ceil(self.episode_steps / self.task_spec.action_repeat)
 
     @property
+    def noise_range(self) -> tuple[int, int]:
+        """Noise-level range [low, high) of the diffusion timestep the frames are scored at."""
+        return self.task_spec.noise_range
+
+    @property
     def success_bonus(self) -> float:
         """Weight of ``info["success"]`` in the actor's reward (2.0 for Meta-World, else 0.0)."""
         return self.task_spec.success_bonus
@@ -627,7 +671,7 @@ class TadpoleEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Starts an episode; a ``seed`` re-seeds the task (Meta-World: a new fixed placement)."""
+        """Starts an episode; a ``seed`` re-seeds the task (Meta-World: its placement sequence)."""
         super().reset(seed=seed)
         obs = self.sim.reset(seed)
         self._sim_steps = 0
@@ -681,6 +725,7 @@ def make_env(
     action_repeat: int | None = None,
     render_quality: RenderQuality = "paper",
     texture_cache_dir: Path | None = None,
+    noise_range: tuple[int, int] | None = None,
 ) -> TadpoleEnv:
     """Returns the task ``name`` (see ``list_tasks()``) as a gymnasium env.
 
@@ -688,6 +733,7 @@ def make_env(
     ``action_repeat`` override the task's defaults. ``cameras`` lists the views of
     ``render_views()`` (default: just the reward camera). ``render_quality="fast"`` turns off
     multisampling, shadows and reflections for CPU rendering; "paper" keeps the paper's look.
+    ``noise_range`` overrides the task's noise-level range [low, high) (``env.noise_range``).
     """
     spec = task_spec(name)
     if render_quality not in ("paper", "fast"):
@@ -708,6 +754,8 @@ def make_env(
         ):
             raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
         overrides["action_repeat"] = action_repeat
+    if noise_range is not None:
+        overrides["noise_range"] = check_noise_range(noise_range)
     spec = dataclasses.replace(spec, **overrides)
     if cameras is not None and len(cameras) == 0:
         raise ValueError("cameras must name at least one camera")

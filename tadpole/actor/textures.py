@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 #: Bump when the generators change, so stale cache files are not reused.
-TEXTURE_VERSION = 1
+TEXTURE_VERSION = 2
 
 #: Side of the square, seamlessly tiling grass texture, in pixels.
 GRASS_SIZE = 1024
@@ -36,11 +36,30 @@ SKY_FILE = f"tadpole-sky-v{TEXTURE_VERSION}.png"
 
 _SEED = 20240617  # fixed: the textures are part of the environment definition
 
-# Sky colours (linear 0..1 RGB): deep blue at the zenith, pale blue at the horizon, and a muted
-# green-grey below it (only visible past the far edge of the floor).
-_ZENITH = np.array([0.20, 0.42, 0.82])
-_HORIZON = np.array([0.68, 0.82, 0.96])
+# Sky colours (0..1 RGB), after a photographic daytime sky: deep blue at the zenith, brightening
+# to a hazy near-white at the horizon, a sun glow on one side, white cumulus clouds with grey
+# bases, and a muted green-grey below the horizon (only visible past the far edge of the floor).
+_ZENITH = np.array([0.16, 0.36, 0.74])
+_HORIZON = np.array([0.74, 0.85, 0.95])
 _GROUND = np.array([0.33, 0.42, 0.28])
+_SUN_GLOW = np.array([1.00, 0.97, 0.88])
+_CLOUD_LIT = np.array([0.97, 0.97, 0.98])
+_CLOUD_BASE = np.array([0.66, 0.69, 0.76])
+_SUN_AZIMUTH = np.deg2rad(110.0)  # from +x towards +y: off to the side of the reward cameras
+_SUN_ELEVATION = np.deg2rad(38.0)
+_CLOUD_COVER = 0.42  # fraction of the sky (overhead) under cloud
+
+# Skybox face directions in MuJoCo's world frame (z up), measured by rendering a coded skybox: a
+# face pixel at column a and row b (both in [-1, 1], left to right and top to bottom) looks along
+# centre + a * right + b * down.
+_FACE_AXES = {
+    "U": ((0, 0, 1), (1, 0, 0), (0, -1, 0)),
+    "L": ((-1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    "F": ((0, -1, 0), (1, 0, 0), (0, 0, -1)),
+    "R": ((1, 0, 0), (0, 1, 0), (0, 0, -1)),
+    "B": ((0, 1, 0), (-1, 0, 0), (0, 0, -1)),
+    "D": ((0, 0, -1), (1, 0, 0), (0, 1, 0)),
+}
 
 # Grass colours: dark and light blades, and a dry yellow-green for sparse patches.
 _GRASS_DARK = np.array([0.10, 0.27, 0.05])
@@ -82,29 +101,68 @@ def make_grass(size: int = GRASS_SIZE, seed: int = _SEED) -> np.ndarray:
     return (np.clip(rgb, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
 
 
-def _sky_colour(elevation_sin: np.ndarray) -> np.ndarray:
-    """Returns (..., 3) sky colours for the sine of the elevation of each view direction."""
-    s = elevation_sin[..., None]
-    up = np.clip(s, 0.0, 1.0) ** 0.6
-    sky = _HORIZON + up * (_ZENITH - _HORIZON)
+def _face_directions(face: int, axes: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """Returns the (face, face, 3) unit view directions of one skybox face's pixels."""
+    centre, right, down = (np.asarray(a, dtype=float) for a in axes)
+    c = (np.arange(face) + 0.5) / face * 2.0 - 1.0
+    a, b = np.meshgrid(c, c)  # (face, face): column, row
+    d = centre + a[..., None] * right + b[..., None] * down  # (face, face, 3)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _cloud_field(rng: np.random.Generator, p: np.ndarray) -> np.ndarray:
+    """Returns fractal noise (zero mean, unit-ish std) at points p (..., 2) of the cloud layer."""
+    field = np.zeros(p.shape[:-1])
+    for octave in range(5):
+        freq, amp = 1.6 * 2.0**octave, 0.55**octave
+        for _ in range(7):
+            angle, phase = rng.uniform(0, 2 * np.pi, size=2)
+            w = freq * rng.uniform(0.7, 1.3) * np.array([np.cos(angle), np.sin(angle)])
+            field += amp * np.cos(p @ w + phase)
+    return field / np.sqrt(7 * sum(0.55 ** (2 * o) for o in range(5)) / 2)
+
+
+def _sky_colour(d: np.ndarray, seed: int) -> np.ndarray:
+    """Returns (..., 3) sky colours for unit view directions d (..., 3), z up."""
+    s = d[..., 2:3]  # sine of the elevation
+    up = np.clip(s, 0.0, 1.0)
+    sky = _HORIZON + up**0.45 * (_ZENITH - _HORIZON)  # bright haze low, deep blue high
+    sun = np.array(
+        [
+            np.cos(_SUN_ELEVATION) * np.cos(_SUN_AZIMUTH),
+            np.cos(_SUN_ELEVATION) * np.sin(_SUN_AZIMUTH),
+            np.sin(_SUN_ELEVATION),
+        ]
+    )
+    cos_sun = np.clip(d @ sun, -1.0, 1.0)[..., None]
+    glow = 0.55 * np.exp((cos_sun - 1.0) / 0.06) + 0.25 * np.exp((cos_sun - 1.0) / 0.6)
+    sky = sky + glow * (_SUN_GLOW - sky)
+    # Clouds on a flat layer overhead: perspective makes them smaller and denser to the horizon.
+    rng = np.random.default_rng(seed)
+    height = np.maximum(s, 0.0) + 0.06
+    layer = d[..., :2] / height  # (..., 2): where the view ray meets the cloud layer
+    noise = _cloud_field(rng, layer)
+    detail = _cloud_field(rng, layer * 3.1)
+    threshold = np.quantile(noise, 1.0 - _CLOUD_COVER)
+    density = np.clip((noise - threshold) * 0.9 + 0.15 * detail, 0.0, 1.0)[..., None]
+    fade = np.clip(s / 0.04, 0.0, 1.0) * (1.0 - 0.55 * np.exp(-np.maximum(s, 0.0) / 0.12))
+    shade = np.clip(0.35 + 0.8 * (noise[..., None] - threshold), 0.0, 1.0)  # thick: lit tops
+    cloud = _CLOUD_BASE + shade * (_CLOUD_LIT - _CLOUD_BASE)
+    cloud = cloud + 0.5 * glow * (_SUN_GLOW - cloud)
+    alpha = np.clip(density * 1.6, 0.0, 1.0) * fade
+    sky = sky + alpha * (cloud - sky)
     down = np.clip(-s * 8.0, 0.0, 1.0)  # quick fade to the ground colour below the horizon
     return sky + down * (_GROUND - sky)
 
 
-def make_sky(face: int = SKY_FACE) -> np.ndarray:
-    """Returns a (3 face, 4 face, 3) uint8 skybox in ``SKY_GRIDLAYOUT``: zenith-to-horizon blue."""
-    # Pixel centres on a face, in [-1, 1]; v grows towards the top row.
-    c = (np.arange(face) + 0.5) / face * 2.0 - 1.0
-    u, v = np.meshgrid(c, -c)  # (face, face) each
-    norm = np.sqrt(1.0 + u**2 + v**2)
-    side = _sky_colour(v / norm)  # side faces: elevation from the row
-    top = _sky_colour(1.0 / norm)  # up face: radially symmetric, so its orientation is moot
-    bottom = _sky_colour(-1.0 / norm)
+def make_sky(face: int = SKY_FACE, seed: int = _SEED) -> np.ndarray:
+    """Returns a (3 face, 4 face, 3) uint8 skybox in ``SKY_GRIDLAYOUT``: blue sky, sun, clouds."""
+    cells = {"U": (0, 1), "L": (1, 0), "F": (1, 1), "R": (1, 2), "B": (1, 3), "D": (2, 1)}
+    dirs = np.stack([_face_directions(face, _FACE_AXES[f]) for f in cells])  # (6, face, face, 3)
+    colours = _sky_colour(dirs, seed)  # one field over the whole sphere: no seams at the edges
     grid = np.zeros((3 * face, 4 * face, 3))  # (rows, cols, 3)
-    grid[0:face, face : 2 * face] = top
-    for col in range(4):
-        grid[face : 2 * face, col * face : (col + 1) * face] = side
-    grid[2 * face : 3 * face, face : 2 * face] = bottom
+    for colour, (row, col) in zip(colours, cells.values(), strict=True):
+        grid[row * face : (row + 1) * face, col * face : (col + 1) * face] = colour
     return (np.clip(grid, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
 
 
