@@ -9,7 +9,7 @@ import sys
 import threading
 from pathlib import Path
 
-from tadpole.config import add_arguments, from_args
+from tadpole.config import ArgumentParser, add_arguments, from_args
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -96,12 +96,23 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+class _BadImage(ValueError):
+    """An image file that is missing or not an image (one line, no traceback)."""
+
+
 def _load_image(path: str):
     import numpy as np
-    from PIL import Image
+    from PIL import Image, UnidentifiedImageError
 
-    with Image.open(path) as im:
-        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except FileNotFoundError:
+        raise _BadImage(f"no such image file: {path}") from None
+    except IsADirectoryError:
+        raise _BadImage(f"{path} is a folder, not an image file") from None
+    except (UnidentifiedImageError, OSError) as e:
+        raise _BadImage(f"{path} is not an image PIL can read ({e})") from None
 
 
 def _score(args: argparse.Namespace) -> int:
@@ -113,7 +124,11 @@ def _score(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    images = [_load_image(p) for p in args.images]
+    try:
+        images = [_load_image(p) for p in args.images]
+    except _BadImage as e:
+        print(f"tadpole score: {e}", file=sys.stderr)
+        return 2
     seeds = [args.seed + i for i in range(len(images))]
     if args.server:
         import os
@@ -121,7 +136,7 @@ def _score(args: argparse.Namespace) -> int:
         import grpc
 
         from tadpole.client import RewardClient
-        from tadpole.server.auth import TOKEN_ENV
+        from tadpole.common.auth import TOKEN_ENV
 
         token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
         try:
@@ -132,6 +147,16 @@ def _score(args: argparse.Namespace) -> int:
             print(f"tadpole score: {e}", file=sys.stderr)
             return 2
         with client:
+            try:  # a connection first, with a short timeout: silence means nothing is there
+                grpc.channel_ready_future(client.channel).result(timeout=args.connect_timeout)
+            except grpc.FutureTimeoutError:
+                tls = " over TLS" if args.tls_ca else ""
+                print(
+                    f"tadpole score: nothing answers at {args.server}{tls} (no connection in "
+                    f"{args.connect_timeout:g} s); is `tadpole serve` running there?",
+                    file=sys.stderr,
+                )
+                return 1
             try:
                 client.wait_ready(args.timeout)
                 results = [
@@ -292,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The `tadpole` parser; builds with the core install alone (no torch, MuJoCo, ...)."""
     from tadpole.common.serve_config import ServeConfig
 
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="tadpole",
         description="TADPoLe: dense RL rewards from frozen text-to-image and text-to-video "
         "diffusion models.",
@@ -324,7 +349,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="reward variant (default: the server's; in-process: paper)",
     )
     p.add_argument("--negative-prompt", help="the contrastive variant's negative prompt")
-    p.add_argument("--timeout", type=float, default=60.0, help="seconds per request")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=60.0,
+        help="seconds per request, and for the server to finish loading its model",
+    )
+    p.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=5.0,
+        help="seconds to wait for a connection to --server before saying nothing answers",
+    )
     p.add_argument("--token", help="bearer token for --server (default: $TADPOLE_TOKEN)")
     p.add_argument("--tls-ca", help="connect to --server over TLS, verified against this CA file")
     p.set_defaults(fn=_score)

@@ -11,6 +11,13 @@ from typing import Any, Literal, TypeVar, get_args, get_origin
 C = TypeVar("C")
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error: `tadpole run: --scorer: invalid choice ... (see -h)`."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 

@@ -36,7 +36,7 @@ from typing import Any, Literal
 
 from tadpole.common import lifeline
 from tadpole.common.threads import ThreadBudget, budget_for, env_for, parse_budget
-from tadpole.config import add_arguments, from_args
+from tadpole.config import ArgumentParser, add_arguments, from_args
 
 TOY_MODEL = Path(__file__).resolve().parent / "models" / "toy-cartpole"
 """The toy text-to-image model the project trains and ships (see `tadpole train-toy-model`)."""
@@ -218,6 +218,42 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
             f"weights with `hf download {SD_IMAGE_MODEL}`"
         ),
     )
+
+
+def _close(word: str, choices: list[str], what: str) -> str:
+    """`unknown task 'x'; did you mean a, b?` with the closest choices (difflib)."""
+    import difflib
+
+    near = difflib.get_close_matches(word, choices, n=4, cutoff=0.5)
+    if near:
+        return f"unknown {what} {word!r}; did you mean {', '.join(near)}?"
+    shown = ", ".join(choices[:8]) + (f", ... ({len(choices)} in all)" if len(choices) > 8 else "")
+    return f"unknown {what} {word!r}; choose from {shown}"
+
+
+def check_config(config: RunConfig) -> None:
+    """Refuse a bad task, prompt, variant or model before anything starts: ValueError, one
+    line (with close matches for a misspelt name)."""
+    from tadpole.actor.envs import list_tasks
+    from tadpole.server.reward import VARIANTS
+
+    tasks = list_tasks()
+    if config.task not in tasks:
+        raise ValueError(_close(config.task, tasks, "task"))
+    if config.prompt is not None and not config.prompt.strip():
+        raise ValueError("--prompt is empty: give the behaviour in words, e.g. 'a person walking'")
+    if config.variant is not None and config.variant not in VARIANTS:
+        raise ValueError(_close(config.variant, list(VARIANTS), "reward variant"))
+    if config.negative_prompt is not None and not config.negative_prompt.strip():
+        raise ValueError("--negative-prompt is empty")
+    if config.variant == "contrastive" and config.negative_prompt is None:
+        toy = config.model in (None, str(TOY_MODEL)) and config.task.startswith("cartpole")
+        if not toy or config.scorer == "mock":
+            raise ValueError("--variant contrastive needs --negative-prompt (what to avoid)")
+    if config.model is not None and config.scorer != "mock":
+        from tadpole.server.models import resolve_model_dir
+
+        resolve_model_dir(config.model)  # ModelNotFoundError (a ValueError-like one-liner)
 
 
 def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
@@ -734,7 +770,7 @@ def resume_plan(run_dir: Path, config: RunConfig, argv_steps: bool) -> Plan:
 
 def build_parser() -> argparse.ArgumentParser:
     """`tadpole run` flags, one per RunConfig field."""
-    parser = argparse.ArgumentParser(prog="tadpole run", description=RunConfig.__doc__)
+    parser = ArgumentParser(prog="tadpole run", description=RunConfig.__doc__)
     add_arguments(parser, RunConfig)
     return parser
 
@@ -745,7 +781,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
+    from tadpole.server.models import ModelNotFoundError
+
     config = from_args(RunConfig, args)
+    try:  # nothing has started and no run folder exists yet
+        if not config.resume:
+            check_config(config)
+            tdmpc_config(config, config.preset or "")  # a bad --set item
+    except (ValueError, ModelNotFoundError) as e:
+        print(f"tadpole run: {e}", file=sys.stderr)
+        return 2
     plan: Plan | None
     if config.resume:
         run_dir = Path(config.resume)

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from tadpole.config import add_arguments
+from tadpole.config import ArgumentParser, add_arguments
 
 
 def linear_schedule(start: float, end: float, duration: int, step: int) -> float:
@@ -346,7 +346,7 @@ def apply_overrides(cfg: TDMPCConfig, items: Sequence[str]) -> TDMPCConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     """`tadpole learn` flags, one per LearnConfig field (no torch import to build it)."""
-    parser = argparse.ArgumentParser(prog="tadpole learn", description=LearnConfig.__doc__)
+    parser = ArgumentParser(prog="tadpole learn", description=LearnConfig.__doc__)
     add_arguments(parser, LearnConfig)
     parser.add_argument("--log-level", default="WARNING")
     return parser

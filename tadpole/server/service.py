@@ -312,8 +312,8 @@ class RewardServer:
                 self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
             self._set_health(health_pb2.HealthCheckResponse.SERVING)
         except BaseException as e:  # reported by wait_ready / the serve command
-            self.load_error = e
-            log.error("loading the scorer failed: %s", e)
+            self.load_error = e  # printed once, by whoever waits (not logged here too)
+            log.debug("loading the scorer failed: %s", e, exc_info=True)
         finally:
             self._loaded.set()
 
