@@ -4,7 +4,16 @@
 #   learner : TD-MPC, batched planning for every actor; run folder in ./runs
 #   actor   : MuJoCo actors on the CPU; `docker compose up --scale actor=8`
 # Settings come from the environment or an .env file beside this one (TADPOLE_* below).
+# TADPOLE_TOKEN is required: the reward server's bearer token (any printable ASCII without
+# spaces, e.g. `openssl rand -hex 16`); the actors send it. No token, no start: compose never
+# runs an open reward server.
+# Builds fetch from PyPI; TADPOLE_WHEELS=URL-or-dir of a wheelhouse builds offline from it alone.
+# No GPU: `docker compose -f docker-compose.yml -f docker-compose.cpu.yml up --build
+# --exit-code-from learner` runs a short complete job on the CPU (see that file).
 name: tadpole
+
+x-build-args: &build-args
+  WHEELS: ${TADPOLE_WHEELS:-}
 
 x-gpu: &gpu
   resources:
@@ -19,13 +28,14 @@ services:
     build:
       context: .
       dockerfile: docker/server.Dockerfile
+      args: *build-args
     image: tadpole-server:latest
     command:
       - --scorer=${TADPOLE_SCORER:-diffusion}
       - --model=${TADPOLE_MODEL:-stabilityai/stable-diffusion-2-1-base}
       - --max-batch=${TADPOLE_MAX_BATCH:-64}
     environment:
-      TADPOLE_TOKEN: ${TADPOLE_TOKEN:-}
+      TADPOLE_TOKEN: ${TADPOLE_TOKEN:?set TADPOLE_TOKEN, the reward server's bearer token}
     volumes:
       - ${HF_CACHE:-~/.cache/huggingface}:/hf:ro
     deploy:
@@ -42,13 +52,13 @@ services:
     build:
       context: .
       dockerfile: docker/learner.Dockerfile
+      args: *build-args
     image: tadpole-learner:latest
     command:
       - --task=${TADPOLE_TASK:-humanoid-stand}
       - --prompt=${TADPOLE_PROMPT:-a person standing}
       - --run-dir=/runs/${TADPOLE_RUN:-humanoid-stand}
       - --device=cuda
-      - --eval-every=${TADPOLE_EVAL_EVERY:-20}
     volumes:
       - ./runs:/runs
     deploy:
@@ -64,6 +74,7 @@ services:
     build:
       context: .
       dockerfile: docker/actor.Dockerfile
+      args: *build-args
     image: tadpole-actor:latest
     command:
       - --env=${TADPOLE_TASK:-humanoid-stand}
@@ -72,6 +83,8 @@ services:
       - --learner=learner:50061
       - --num-envs=${TADPOLE_ENVS_PER_ACTOR:-4}
       - --eval-dir=/runs/${TADPOLE_RUN:-humanoid-stand}/videos
+    environment:
+      TADPOLE_TOKEN: ${TADPOLE_TOKEN:?set TADPOLE_TOKEN, the reward server's bearer token}
     volumes:
       - ./runs:/runs
     depends_on:

@@ -1,18 +1,29 @@
 # An actor: MuJoCo environments rendered headless (EGL with Mesa, or OSMesa), no GPU, no torch.
-FROM python:3.11-slim
-ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+#
+# The image holds the installed wheel and its `sim` extra, not the source tree. pip fetches
+# from PyPI; for an offline or air-gapped build, serve a wheelhouse (`pip wheel -w DIR ...`)
+# and pass `--build-arg WHEELS=URL-or-dir-of-it`: then pip installs from it alone (--no-index).
+FROM python:3.11-slim AS base
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONUNBUFFERED=1
+
+# The project's wheel, built from the source tree in a throw-away stage.
+FROM base AS wheel
+ARG WHEELS=
+COPY pyproject.toml setup.py README.md /src/
+COPY tadpole /src/tadpole
+RUN pip wheel -q --no-deps ${WHEELS:+--no-index --find-links $WHEELS} -w /dist /src
+
+FROM base
+ARG WHEELS=
+ENV DEBIAN_FRONTEND=noninteractive MUJOCO_GL=egl
 RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
         libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/*
-WORKDIR /src
-COPY pyproject.toml setup.py README.md ./
-COPY tadpole tadpole
-COPY server server
-COPY actor actor
-COPY learner learner
-COPY protos protos
-COPY benchmarks benchmarks
-COPY toy toy
-RUN pip install -q ".[sim]"
+COPY --from=wheel /dist /dist
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[sim]" \
+    && rm -rf /dist \
+    && python -c 'import tadpole.actor.process, mujoco, dm_control' && tadpole actor --help >/dev/null
+WORKDIR /work
 # The actor id must be unique per process: the container's hostname plus its start time.
-ENTRYPOINT ["sh", "-c", "exec python -m tadpole.actor.process --actor-id \"$(hostname)-$(date +%s)\" \"$@\"", "actor"]
+# TADPOLE_TOKEN, when set, is the reward server's bearer token.
+ENTRYPOINT ["sh", "-c", "exec tadpole actor --actor-id \"$(hostname)-$(date +%s)\" \"$@\"", "actor"]

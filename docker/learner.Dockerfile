@@ -1,24 +1,36 @@
-# The TD-MPC learner: model, replay and batched planning on a GPU; MuJoCo only to read the
-# task's observation and action sizes.
-FROM nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04
-ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 MUJOCO_GL=egl
-RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
-        python3 python3-venv python3-dev build-essential libegl1 libgl1-mesa-dri libosmesa6 \
+# The TD-MPC learner: model, replay and batched planning on a GPU. It needs torch and the
+# `learn` extra only: no diffusers, no MuJoCo, no Meta-World (the task's sizes come from the
+# task table, not from building the environment).
+#
+# The image holds the installed wheel, not the source tree. pip fetches from PyPI; for an
+# offline or air-gapped build, serve a wheelhouse (`pip wheel -w DIR ...`) and pass
+# `--build-arg WHEELS=URL-or-dir-of-it`: then pip installs from it alone (--no-index).
+FROM nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04 AS base
+ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONUNBUFFERED=1
+RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends python3 python3-venv \
     && rm -rf /var/lib/apt/lists/* \
     && python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-WORKDIR /src
-RUN pip install -q "torch==2.13.0"
-COPY pyproject.toml setup.py README.md ./
-COPY tadpole tadpole
-COPY server server
-COPY actor actor
-COPY learner learner
-COPY protos protos
-COPY benchmarks benchmarks
-COPY toy toy
-RUN pip install -q ".[server,sim]"
+ARG WHEELS=
+# torch first, in its own layer: its CUDA wheels are the big layer and change least
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "torch==2.13.0"
+
+# The project's wheel, built from the source tree in a throw-away stage.
+FROM base AS wheel
+ARG WHEELS=
+COPY pyproject.toml setup.py README.md /src/
+COPY tadpole /src/tadpole
+RUN pip wheel -q --no-deps ${WHEELS:+--no-index --find-links $WHEELS} -w /dist /src
+
+FROM base
+ARG WHEELS=
+COPY --from=wheel /dist /dist
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[learn]" \
+    && rm -rf /dist \
+    && python -c 'import tadpole.learner.process' && tadpole learn --help >/dev/null
+WORKDIR /work
 EXPOSE 50061
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \
     CMD python -c "import grpc; from tadpole.health import wait_serving; wait_serving(grpc.insecure_channel('127.0.0.1:50061'), 'tadpole.v1.LearnerService', 4)"
-ENTRYPOINT ["python", "-m", "tadpole.learner.process", "--host", "0.0.0.0", "--port", "50061"]
+ENTRYPOINT ["tadpole", "learn", "--host", "0.0.0.0", "--port", "50061"]

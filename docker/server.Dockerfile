@@ -1,27 +1,41 @@
 # The reward server: diffusion models on a GPU. Weights are NOT baked in: mount a Hugging Face
-# cache at /hf (docker-compose.yml does) or a model folder, and pass --model.
-FROM nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04
-ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1 \
-    HF_HOME=/hf HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
-RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
-        python3 python3-venv python3-dev build-essential \
+# cache at /hf (docker-compose.yml does) or a model folder, and pass --model. The shipped toy
+# cartpole model is at /models/toy-cartpole (a link into the installed package).
+#
+# The image holds the installed wheel and its `server` extra, not the source tree. pip fetches
+# from PyPI; for an offline or air-gapped build, serve a wheelhouse (`pip wheel -w DIR ...`)
+# and pass `--build-arg WHEELS=URL-or-dir-of-it`: then pip installs from it alone (--no-index).
+FROM nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04 AS base
+ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONUNBUFFERED=1
+RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends python3 python3-venv \
     && rm -rf /var/lib/apt/lists/* \
     && python3 -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-WORKDIR /src
-# torch first (its CUDA wheels are the big layer and change least)
-RUN pip install -q "torch==2.13.0"
-COPY pyproject.toml setup.py README.md ./
-COPY tadpole tadpole
-COPY server server
-COPY actor actor
-COPY learner learner
-COPY protos protos
-COPY benchmarks benchmarks
-COPY toy toy
-RUN pip install -q ".[server]"
+ARG WHEELS=
+# torch first, in its own layer: its CUDA wheels are the big layer and change least
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "torch==2.13.0"
+
+# The project's wheel, built from the source tree in a throw-away stage.
+FROM base AS wheel
+ARG WHEELS=
+COPY pyproject.toml setup.py README.md /src/
+COPY tadpole /src/tadpole
+RUN pip wheel -q --no-deps ${WHEELS:+--no-index --find-links $WHEELS} -w /dist /src
+
+FROM base
+ARG WHEELS=
+ENV HF_HOME=/hf HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
+COPY --from=wheel /dist /dist
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[server]" \
+    && rm -rf /dist \
+    && mkdir /models \
+    && ln -s "$(python -c 'import pathlib, tadpole.models as m; print(pathlib.Path(m.__file__).parent)')/toy-cartpole" /models/toy-cartpole \
+    && python -c 'import tadpole.server.service, tadpole.server.http' && tadpole --help >/dev/null
+WORKDIR /work
 EXPOSE 50051 8000
 HEALTHCHECK --interval=10s --timeout=5s --start-period=600s --retries=3 \
     CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
+# TADPOLE_TOKEN, when set, is the bearer token scoring needs (docker-compose.yml requires one).
 ENTRYPOINT ["tadpole", "serve", "--host", "0.0.0.0", "--port", "50051", "--http-port", "8000"]
 CMD ["--scorer", "diffusion", "--model", "stabilityai/stable-diffusion-2-1-base"]

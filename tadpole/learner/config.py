@@ -305,6 +305,14 @@ class LearnConfig:
     train: bool = field(default=True, metadata={"help": "do gradient updates (off: serve only)"})
     fsync: bool = field(default=True, metadata={"help": "fsync the episode log before acks"})
     tensorboard: bool = field(default=True, metadata={"help": "write TensorBoard events"})
+    exit_when_trained: bool = field(
+        default=False,
+        metadata={
+            "help": "a bounded job: once train_steps env steps are in and their updates done, "
+            "write the final checkpoint and plot.png and exit with code 0 (off: serve until "
+            "stopped)"
+        },
+    )
     max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
 
     def tdmpc(self) -> TDMPCConfig:

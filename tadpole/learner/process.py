@@ -620,6 +620,8 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     last = 0.0
     while not stop.wait(1.0):
+        if config.exit_when_trained and _trained(lr, config):
+            break
         if time.monotonic() - last > 10:
             last = time.monotonic()
             s = lr.status()
@@ -630,7 +632,22 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
             )
     print("tadpole learn: shutting down (final checkpoint)", flush=True)
     server.stop()
+    if config.exit_when_trained and not stop.is_set():
+        _final_plot(Path(config.run_dir))
     return 0
+
+
+def _trained(lr: Learner, config: LearnConfig) -> bool:
+    """The bounded job's end: train_steps env steps are in and their updates are done."""
+    updates = int(lr.cfg.train_steps * lr.cfg.updates_per_step) if config.train else 0
+    return lr.env_steps >= lr.cfg.train_steps and lr.updates >= updates
+
+
+def _final_plot(run_dir: Path) -> None:
+    from tadpole.runner import plot
+
+    out = plot(run_dir)
+    print(f"tadpole learn: step budget done; plot {out}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
