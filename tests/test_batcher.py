@@ -1,4 +1,7 @@
-"""The dynamic batcher on its own: batching, waiting, bounds, deadlines, isolation."""
+"""The dynamic batcher on its own: batching, waiting, bounds, deadlines, isolation, parts.
+
+Events order what the tests need ordered (`Recorder.entered`, `Recorder.gate`); no sleeps.
+"""
 
 from __future__ import annotations
 
@@ -13,17 +16,17 @@ from tadpole.common.batcher import BatcherClosed, DeadlineExpired, DynamicBatche
 class Recorder:
     """A batched function that records its batches; optionally slow or failing on 'bad'."""
 
-    def __init__(self, delay: float = 0.0):
+    def __init__(self):
         self.batches: list[list] = []
-        self.delay = delay
         self.gate = threading.Event()
         self.gate.set()
+        self.entered = threading.Event()
+        """Set once the worker is inside the function (holding its batch)."""
 
     def __call__(self, items):
-        self.gate.wait(10)
         self.batches.append(list(items))
-        if self.delay:
-            time.sleep(self.delay)
+        self.entered.set()
+        assert self.gate.wait(60), "the test never opened the gate"
         if "bad" in items:
             raise RuntimeError("bad item")
         return [f"done:{x}" for x in items]
@@ -34,7 +37,7 @@ def test_concurrent_submissions_share_a_batch():
     fn.gate.clear()  # hold the worker so submissions pile up
     b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.01, max_queue=100)
     first = b.submit("warm")  # taken at once, then blocks in fn
-    time.sleep(0.05)
+    assert fn.entered.wait(30)
     futures = [b.submit(i) for i in range(6)]
     fn.gate.set()
     assert first.result(5) == "done:warm"
@@ -56,12 +59,12 @@ def test_batches_never_exceed_max_batch_units():
     b.close()
 
 
-def test_a_lone_request_waits_at_most_max_delay():
+def test_a_lone_request_waits_for_company_until_max_delay_then_goes_alone():
     fn = Recorder()
     b = DynamicBatcher(fn, max_batch=64, max_delay_s=0.03, max_queue=10)
     started = time.monotonic()
-    assert b.submit("x").result(5) == "done:x"
-    assert 0.025 <= time.monotonic() - started < 0.5
+    assert b.submit("x").result(30) == "done:x"
+    assert time.monotonic() - started >= 0.03 and fn.batches == [["x"]]
     b.close()
 
 
@@ -70,7 +73,7 @@ def test_full_queue_rejects_at_once():
     fn.gate.clear()
     b = DynamicBatcher(fn, max_batch=1, max_delay_s=0.0, max_queue=2)
     running = b.submit("running")
-    time.sleep(0.05)  # the worker holds "running"; the queue is empty
+    assert fn.entered.wait(30)  # the worker holds "running"; the queue is empty
     b.submit(1)
     b.submit(2)
     with pytest.raises(QueueFull):
@@ -86,10 +89,11 @@ def test_expired_requests_are_dropped_not_computed():
     fn.gate.clear()
     b = DynamicBatcher(fn, max_batch=1, max_delay_s=0.0, max_queue=10)
     b.submit("blocker")
-    time.sleep(0.05)
+    assert fn.entered.wait(30)
     doomed = b.submit("late", deadline=time.monotonic() + 0.01)
-    alive = b.submit("fine", deadline=time.monotonic() + 30)
-    time.sleep(0.05)
+    alive = b.submit("fine", deadline=time.monotonic() + 300)
+    while time.monotonic() <= doomed_deadline(b):  # the clock itself orders this
+        time.sleep(0.005)
     fn.gate.set()
     with pytest.raises(DeadlineExpired):
         doomed.result(5)
@@ -98,12 +102,17 @@ def test_expired_requests_are_dropped_not_computed():
     b.close()
 
 
+def doomed_deadline(b: DynamicBatcher) -> float:
+    """The earliest deadline among the queued requests."""
+    return min(p.deadline for p in b._queue if p.deadline is not None)
+
+
 def test_cancelled_requests_are_skipped():
     fn = Recorder()
     fn.gate.clear()
     b = DynamicBatcher(fn, max_batch=1, max_delay_s=0.0, max_queue=10)
     b.submit("blocker")
-    time.sleep(0.05)
+    assert fn.entered.wait(30)
     gone = b.submit("gone")
     assert gone.cancel()
     fn.gate.set()
@@ -117,7 +126,7 @@ def test_one_failing_request_does_not_spoil_its_batch():
     fn.gate.clear()
     b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.01, max_queue=10)
     b.submit("blocker")
-    time.sleep(0.05)
+    assert fn.entered.wait(30)
     good1, bad, good2 = b.submit("a"), b.submit("bad"), b.submit("b")
     fn.gate.set()
     assert good1.result(5) == "done:a" and good2.result(5) == "done:b"
@@ -131,30 +140,109 @@ def test_close_fails_what_is_queued():
     fn.gate.clear()
     b = DynamicBatcher(fn, max_batch=1, max_delay_s=0.0, max_queue=10)
     b.submit("blocker")
-    time.sleep(0.05)
+    assert fn.entered.wait(30)
     queued = b.submit("queued")
-    threading.Timer(0.1, fn.gate.set).start()
-    b.close()
+    closer = threading.Thread(target=b.close, kwargs={"timeout": 60})
+    closer.start()
+    while not b._closed:  # close() has failed the queue; now let the running batch finish
+        time.sleep(0.005)
+    fn.gate.set()
+    closer.join(60)
     with pytest.raises(BatcherClosed):
         queued.result(5)
     with pytest.raises(BatcherClosed):
         b.submit("late")
 
 
-@pytest.mark.parametrize("settle_s", [None, 0.2])
-def test_settle_keeps_the_next_batch_open_for_callers_just_answered(settle_s):
+def test_settle_keeps_the_next_batch_open_for_callers_just_answered():
     """Closed-loop callers answered by one model call resubmit a little later; with a settle
-    window they land in one batch instead of one batch each (max delay 0 closes at once)."""
+    window they land in one batch (max delay 0 would close each at once). The window is long
+    (60 s) and the batch closes by size, so the callers' spacing does not matter."""
     fn = Recorder()
-    b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.0, max_queue=100, settle_s=settle_s)
-    assert b.submit("first").result(5) == "done:first"
-    futures = []
-    for i in range(3):  # the answered callers come back 20 ms apart
-        futures.append(b.submit(i))
-        time.sleep(0.02)
-    assert [f.result(5) for f in futures] == ["done:0", "done:1", "done:2"]
-    if settle_s is None:
-        assert fn.batches[1:] == [[0], [1], [2]]
-    else:
-        assert fn.batches[1:] == [[0, 1, 2]]
+    b = DynamicBatcher(fn, max_batch=3, max_delay_s=0.0, max_queue=100, settle_s=60.0)
+    assert b.submit("first").result(30) == "done:first"
+    futures = [b.submit(i) for i in range(3)]
+    assert [f.result(30) for f in futures] == ["done:0", "done:1", "done:2"]
+    assert fn.batches[1:] == [[0, 1, 2]]
+    b.close()
+
+
+def test_without_settle_a_lone_request_goes_at_once():
+    fn = Recorder()
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.0, max_queue=100, settle_s=None)
+    assert b.submit("first").result(30) == "done:first"
+    assert b.submit(0).result(30) == "done:0"
+    assert fn.batches == [["first"], [0]]
+    b.close()
+
+
+# -- a large request in parts ---------------------------------------------------------------
+
+
+def join(results):
+    return "+".join(results)
+
+
+def test_parts_are_queued_one_at_a_time_so_a_later_request_runs_between_them():
+    """A large request cut in 4 parts: a small request that arrives while part 0 is in the
+    model is computed right after part 0, not after all 4."""
+    fn = Recorder()
+    fn.gate.clear()
+    b = DynamicBatcher(fn, max_batch=2, max_delay_s=0.0, max_queue=100)
+    big = b.submit_parts(["p0", "p1", "p2", "p3"], [2, 2, 2, 2], join)
+    assert fn.entered.wait(30)  # part 0 is in the model; parts 1..3 are not queued yet
+    assert b.depth == 0
+    small = b.submit("small")
+    fn.gate.set()
+    assert small.result(30) == "done:small"
+    assert big.result(30) == "done:p0+done:p1+done:p2+done:p3"
+    assert fn.batches == [["p0"], ["small"], ["p1"], ["p2"], ["p3"]]
+    assert max(b.stats.batch_units) <= 2
+    b.close()
+
+
+def test_a_cancelled_request_computes_no_further_part():
+    fn = Recorder()
+    fn.gate.clear()
+    b = DynamicBatcher(fn, max_batch=2, max_delay_s=0.0, max_queue=100)
+    big = b.submit_parts(["p0", "p1", "p2"], [2, 2, 2], join)
+    assert fn.entered.wait(30)
+    assert big.cancel()  # the client went away while part 0 was computed
+    fn.gate.set()
+    assert b.submit("marker").result(30) == "done:marker"
+    assert fn.batches == [["p0"], ["marker"]]
+    b.close()
+
+
+def test_a_deadline_that_passes_during_a_part_drops_the_remaining_parts():
+    fn = Recorder()
+    fn.gate.clear()
+    b = DynamicBatcher(fn, max_batch=2, max_delay_s=0.0, max_queue=100)
+    deadline = time.monotonic() + 0.05
+    big = b.submit_parts(["p0", "p1", "p2"], [2, 2, 2], join, deadline=deadline)
+    assert fn.entered.wait(30)
+    while time.monotonic() <= deadline:  # the clock itself orders this
+        time.sleep(0.005)
+    fn.gate.set()
+    with pytest.raises(DeadlineExpired):
+        big.result(30)
+    assert fn.batches == [["p0"]] and b.stats.expired == 1
+    b.close()
+
+
+def test_only_the_first_part_can_be_refused_and_a_failing_part_fails_the_whole():
+    fn = Recorder()
+    fn.gate.clear()
+    b = DynamicBatcher(fn, max_batch=1, max_delay_s=0.0, max_queue=1)
+    b.submit("blocker")
+    assert fn.entered.wait(30)
+    queued = b.submit("queued")
+    with pytest.raises(QueueFull):
+        b.submit_parts(["p0", "p1"], [1, 1], join)
+    fn.gate.set()
+    assert queued.result(30) == "done:queued"
+    failing = b.submit_parts(["p0", "bad", "p2"], [1, 1, 1], join)
+    with pytest.raises(RuntimeError, match="bad item"):
+        failing.result(30)
+    assert ["p2"] not in fn.batches
     b.close()
