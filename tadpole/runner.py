@@ -103,6 +103,18 @@ class RunConfig:
             "help": "comma list of cameras scored per step, reward = their mean (multi-view)"
         },
     )
+    video: bool = field(
+        default=False,
+        metadata={
+            "help": "Video-TADPoLe: each env's frames stream to a video session, rewards from "
+            "sliding windows (--scorer mock, or --model an AnimateDiff folder such as "
+            "`tadpole make-tiny-model DIR --video`)"
+        },
+    )
+    video_window: int | None = field(
+        default=None,
+        metadata={"help": "with --video: frames per window n (unset: the task's, else 4)"},
+    )
     render_size: int | None = field(
         default=None, metadata={"help": "frame side (unset: 64 on CPU, the task's size on GPU)"}
     )
@@ -190,6 +202,15 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
     """(scorer, model, why) for the config; `auto` prefers real weights, then the toy model."""
     if config.scorer == "mock":
         return "mock", None, "asked for (--scorer mock)"
+    if config.video:  # Video-TADPoLe: an AnimateDiff model, or the mock video scorer
+        if config.model:
+            return "diffusion", config.model, "asked for (--video --model)"
+        if config.scorer == "diffusion":
+            raise ValueError(
+                "--video --scorer diffusion needs --model: an AnimateDiff folder "
+                "(`tadpole make-tiny-model DIR --video` builds a tiny one)"
+            )
+        return "mock", None, "--video without --model: the mock video scorer stands in"
     if config.scorer == "diffusion" or config.model:
         model = config.model or (
             str(TOY_MODEL) if config.task.startswith("cartpole") else SD_IMAGE_MODEL
@@ -235,7 +256,7 @@ def check_config(config: RunConfig) -> None:
     """Refuse a bad task, prompt, variant or model before anything starts: ValueError, one
     line (with close matches for a misspelt name)."""
     from tadpole.actor.envs import list_tasks
-    from tadpole.server.reward import VARIANTS
+    from tadpole.common.defaults import VARIANTS
 
     tasks = list_tasks()
     if config.task not in tasks:
@@ -253,7 +274,7 @@ def check_config(config: RunConfig) -> None:
     if config.model is not None and config.scorer != "mock":
         from tadpole.server.models import resolve_model_dir
 
-        resolve_model_dir(config.model)  # ModelNotFoundError (a ValueError-like one-liner)
+        resolve_model_dir(config.model)  # ModelNotFoundError (a FileNotFoundError), one line
 
 
 def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
@@ -426,15 +447,24 @@ class Run:
         self._steps = 0
         self._learner_channel: Any = None
         self._learner_stub: Any = None
+        auto = budget_for(self.cfg.reward_replicas, self.cfg.actors * self.cfg.envs_per_actor)
+        self.threads: ThreadBudget = (
+            auto if self.cfg.threads == "auto" else parse_budget(self.cfg.threads, auto)
+        )
 
     # -- start ------------------------------------------------------------------------------
 
-    def server_argv(self, i: int) -> list[str]:
+    def server_argv(self, i: int, port: int = 0) -> list[str]:
         p = self.plan
         port_file = str(self.ports / f"reward-{i}")
-        argv = _py("-m", "tadpole", "serve", "--port", "0", "--port-file", port_file,
-                   "--scorer", p.scorer, "--device", p.device)  # fmt: skip
-        if p.model:
+        image = "mock" if self.cfg.video else p.scorer  # --video: the image model is unused
+        argv = _py("-m", "tadpole", "serve", "--port", str(port), "--port-file", port_file,
+                   "--scorer", image, "--device", p.device)  # fmt: skip
+        if self.cfg.video:
+            argv += ["--video-scorer", p.scorer]
+            if p.model:
+                argv += ["--video-model", p.model]
+        elif p.model:
             argv += ["--model", p.model]
         if p.variant:
             argv += ["--variant", p.variant]
@@ -442,18 +472,17 @@ class Run:
             argv += ["--negative-prompt", p.negative_prompt]
         return argv
 
-    def learner_argv(self) -> list[str]:
+    def learner_argv(self, port: int = 0) -> list[str]:
         c = self.cfg
         argv = _py("-m", "tadpole.learner.process", "--task", c.task, "--run-dir",
-                   str(self.run_dir), "--port", "0", "--port-file", str(self.ports / "learner"),
-                   "--device", self.plan.device, "--seed", str(c.seed), "--eval-every",
-                   str(c.eval_every), "--checkpoint-every", str(c.checkpoint_every))  # fmt: skip
+                   str(self.run_dir), "--port", str(port), "--port-file",
+                   str(self.ports / "learner"), "--device", self.plan.device, "--seed",
+                   str(c.seed), "--checkpoint-every", str(c.checkpoint_every),
+                   "--threads", str(self.threads.learner))  # fmt: skip
         if self.plan.preset:
             argv += ["--preset", self.plan.preset]
-        if self.plan.device == "cpu":  # actors, servers and the learner share the cores
-            argv += ["--threads", "1"]
-        if c.set:
-            argv += ["--set", *c.set]
+        # The run's length is the learner's train_steps too: one number, no updates past it.
+        argv += ["--set", *c.set, f"train_steps={c.steps}"]
         if self.plan.prompt:
             argv += ["--prompt", self.plan.prompt]
         return argv
@@ -461,12 +490,15 @@ class Run:
     def actor_id(self, i: int) -> str:
         return f"actor-{i}" + (f".r{self.plan.incarnation}" if self.plan.incarnation else "")
 
-    def actor_argv(self, i: int, reward: str, learner: str) -> list[str]:
+    def actor_argv(
+        self, i: int, reward: str, learner: str, actor_id: str | None = None
+    ) -> list[str]:
         c, p = self.cfg, self.plan
         argv = _py("-m", "tadpole.actor.process", "--env", c.task, "--reward-server", reward,
                    "--learner", learner, "--num-envs", str(c.envs_per_actor),
                    "--seed", str(c.seed * 1000 + 17 * i + 100_000 * p.incarnation),
-                   "--actor-id", self.actor_id(i), "--render-quality", p.render_quality,
+                   "--actor-id", actor_id or self.actor_id(i), "--render-quality",
+                   p.render_quality,
                    "--eval-dir", str(self.run_dir / "videos"), "--max-backlog",
                    str(max(8, c.envs_per_actor)), "--log-every-s", "0")  # fmt: skip
         if p.render_size:
@@ -475,6 +507,10 @@ class Run:
             argv += ["--max-steps", str(c.episode_steps)]
         if c.cameras:
             argv += ["--cameras", c.cameras]
+        if c.video:
+            argv += ["--video"]
+            if c.video_window:
+                argv += ["--video-window", str(c.video_window)]
         repeat = c.action_repeat or default_action_repeat(c.task)
         if repeat:
             argv += ["--action-repeat", str(repeat)]
@@ -488,13 +524,24 @@ class Run:
         from tadpole.health import wait_serving
 
         timeout = self.cfg.start_timeout_s
+        budget = self.threads
         for i in range(self.cfg.reward_replicas):
             child = Child(
-                f"reward-{i}", self.server_argv(i), self.run_dir, self.ports / f"reward-{i}"
+                f"reward-{i}",
+                self._server_builder(i),
+                self.run_dir,
+                self.ports / f"reward-{i}",
+                env_for(budget.server),
             )
             child.start()
             self.servers.append(child)
-        self.learner = Child("learner", self.learner_argv(), self.run_dir, self.ports / "learner")
+        self.learner = Child(
+            "learner",
+            lambda c: self.learner_argv(c.bound_port),
+            self.run_dir,
+            self.ports / "learner",
+            env_for(budget.learner),
+        )
         self.learner.start()
         addresses = [f"127.0.0.1:{s.port(timeout)}" for s in self.servers]
         for s, address in zip(self.servers, addresses, strict=True):
@@ -506,11 +553,24 @@ class Run:
         self.reward_address = ",".join(addresses)
         self.learner_address = learner
         for i in range(self.cfg.actors):
-            child = Child(
-                self.actor_id(i), self.actor_argv(i, self.reward_address, learner), self.run_dir
-            )
+            child = Child(self.actor_id(i), self._actor_builder(i), self.run_dir,
+                          env=env_for(budget.actor))  # fmt: skip
             child.start()
             self.actors.append(child)
+
+    def _server_builder(self, i: int) -> Callable[[Child], list[str]]:
+        def build(child: Child) -> list[str]:
+            return self.server_argv(i, child.bound_port)  # a restart keeps its port
+
+        return build
+
+    def _actor_builder(self, i: int) -> Callable[[Child], list[str]]:
+        def build(child: Child) -> list[str]:
+            # A restarted actor runs under a new id: its unsent episodes died with it.
+            name = self.actor_id(i) + (f"~{child.restarts}" if child.restarts else "")
+            return self.actor_argv(i, self.reward_address, self.learner_address, name)
+
+        return build
 
     def stop_actors(self) -> None:
         """Stop the training actors (each flushes its acknowledged episodes first)."""
@@ -563,12 +623,19 @@ class Run:
             child.restart()
 
     def eval_episode(self) -> int:
-        """One final evaluation episode (deterministic actions, a video), run to its end."""
+        """The final evaluation: `eval_episodes` episodes (the TD-MPC config's; noise-free
+        actions, videos) by one eval-only actor, run to their end. The learner writes their
+        success rate to eval.csv as one round."""
         p = self.plan
-        argv = self.actor_argv(len(self.actors), self.reward_address, self.learner_address)
-        argv[argv.index("--actor-id") + 1] = f"eval.r{p.incarnation}"
-        argv += ["--eval-only", "--episodes", "1"]
-        child = Child(f"eval.r{p.incarnation}", argv, self.run_dir)
+        name = f"eval.r{p.incarnation}"
+
+        def build(child: Child) -> list[str]:
+            argv = self.actor_argv(
+                len(self.actors), self.reward_address, self.learner_address, name
+            )
+            return argv + ["--eval-only", "--episodes", str(p.eval_episodes)]
+
+        child = Child(name, build, self.run_dir, env=env_for(self.threads.actor))
         child.start()
         assert child.proc is not None
         code = child.proc.wait()
@@ -602,6 +669,15 @@ def read_metrics(run_dir: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def read_evaluations(run_dir: Path) -> list[dict[str, str]]:
+    """The learner's evaluation rounds (eval.csv): success rate over `episodes` each."""
+    path = run_dir / "eval.csv"
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def _mean(rows: list[dict[str, str]], key: str, last: int = 10) -> float:
     values = [float(r[key]) for r in rows[-last:] if r.get(key) not in (None, "")]
     return sum(values) / len(values) if values else float("nan")
@@ -629,7 +705,9 @@ def plot(run_dir: Path) -> Path | None:
             heading += f", {plan['variant']} reward"
         if plan.get("negative_prompt"):
             heading += f" vs {plan['negative_prompt']!r}"
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    rounds = read_evaluations(run_dir)
+    fig, axes = plt.subplots(1, 3 if rounds else 2, figsize=(15 if rounds else 10, 3.8),
+                             constrained_layout=True)  # fmt: skip
     for ax, key, title in (
         (axes[0], "text_return", "text reward per episode"),
         (axes[1], "gt_return", "ground-truth return per episode"),
@@ -645,6 +723,18 @@ def plot(run_dir: Path) -> Path | None:
         ax.set_xlabel("env steps received by the learner")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
+    if rounds:  # the success rate of each evaluation round, with its episode count
+        ax = axes[2]
+        xs = [int(float(r["env_steps"])) for r in rounds]
+        ys = [float(r["success_rate"]) for r in rounds]
+        ax.plot(xs, ys, "D-", ms=5)
+        for x, y, r in zip(xs, ys, rounds, strict=True):
+            ax.annotate(f"n={r['episodes']}", (x, y), textcoords="offset points", xytext=(0, 6),
+                        ha="center", fontsize=7)  # fmt: skip
+        ax.set_ylim(-0.05, 1.1)
+        ax.set_title("evaluation success rate (n = episodes)")
+        ax.set_xlabel("env steps received by the learner")
+        ax.grid(alpha=0.3)
     if heading:
         fig.suptitle(heading, fontsize=10)
     out = run_dir / "plot.png"
@@ -701,8 +791,9 @@ def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run.json").write_text(json.dumps(dataclasses.asdict(plan), indent=2) + "\n")
     cfg = RunConfig(**plan.config)
+    total = int(cfg.steps or 0)  # make_plan / resume_plan set it
     what = plan.scorer + (f" ({plan.model})" if plan.model else "")
-    print(f"tadpole run: {cfg.task} for {cfg.steps} env steps; run folder {run_dir}", flush=True)
+    print(f"tadpole run: {cfg.task} for {total} env steps; run folder {run_dir}", flush=True)
     print(f"tadpole run: scorer {what}: {plan.why}", flush=True)
     if plan.prompt or plan.variant:
         reward = f"prompt {plan.prompt or 'the task default'!r}"
@@ -716,20 +807,26 @@ def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
             "tadpole run: TD-MPC preset cpu-small (a small CPU preset, not the paper's)", flush=True
         )
     run = run if run is not None else Run(plan, run_dir)
+    if isinstance(run, Run):
+        print(f"tadpole run: threads {run.threads.describe()}", flush=True)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     code = 0
     try:
         run.start()
         steps = run.learner_steps()
-        progress = _Progress(run, cfg.steps, steps)
-        while steps < cfg.steps and not stop.wait(1.0):
+        progress = _Progress(run, total, steps)
+        while steps < total and not stop.wait(1.0):
             run.check()
             steps = run.learner_steps()
             progress.update(steps)
         progress.close()
         if not stop.is_set():
-            print("tadpole run: training steps done; one evaluation episode", flush=True)
+            print(
+                f"tadpole run: training steps done; final evaluation ({plan.eval_episodes} "
+                f"episode(s))",
+                flush=True,
+            )
             run.stop_actors()  # stop training first so evaluation sees the final model
             run.eval_episode()
         else:
@@ -750,6 +847,16 @@ def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
     rows = read_metrics(run_dir)
     evals = [r for r in rows if r["kind"] == "eval"]
     videos = sorted((run_dir / "videos").glob("*.mp4")) if (run_dir / "videos").exists() else []
+    rounds = read_evaluations(run_dir)
+    if rounds:
+        last = rounds[-1]
+        print(
+            f"tadpole run: {len(rounds)} evaluation round(s) in {run_dir / 'eval.csv'}; the last "
+            f"({last['source']}, at {last['env_steps']} env steps): success rate "
+            f"{float(last['success_rate']):.2f} over {last['episodes']} episode(s), gt return "
+            f"{float(last['gt_return']):.1f}",
+            flush=True,
+        )
     print(
         f"tadpole run: {len(rows) - len(evals)} training and {len(evals)} evaluation episodes; "
         f"last eval gt return {float(evals[-1]['gt_return']) if evals else float('nan'):.1f}; "
@@ -760,12 +867,22 @@ def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
 
 
 def resume_plan(run_dir: Path, config: RunConfig, argv_steps: bool) -> Plan:
+    """The run's saved plan, one incarnation on; `argv_steps`: --steps was given anew."""
     doc = json.loads((run_dir / "run.json").read_text())
     plan = Plan(**doc)
     plan.incarnation += 1
     if argv_steps:
         plan.config["steps"] = config.steps
     return plan
+
+
+def given_options(argv: list[str]) -> set[str]:
+    """The RunConfig fields given on the command line, in any form argparse takes
+    (`--steps 5000`, `--steps=5000`, an unambiguous prefix)."""
+    parser = build_parser()
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(parser.parse_args(argv)))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -781,14 +898,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
-    from tadpole.server.models import ModelNotFoundError
-
     config = from_args(RunConfig, args)
     try:  # nothing has started and no run folder exists yet
         if not config.resume:
             check_config(config)
             tdmpc_config(config, config.preset or "")  # a bad --set item
-    except (ValueError, ModelNotFoundError) as e:
+    except (ValueError, FileNotFoundError) as e:  # FileNotFoundError: ModelNotFoundError
         print(f"tadpole run: {e}", file=sys.stderr)
         return 2
     plan: Plan | None
@@ -797,7 +912,7 @@ def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
         if not (run_dir / "run.json").exists():
             print(f"tadpole run: {run_dir} has no run.json to resume", file=sys.stderr)
             return 2
-        plan = resume_plan(run_dir, config, "--steps" in argv)
+        plan = resume_plan(run_dir, config, "steps" in given_options(argv))
     else:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = Path(config.run_dir or f"runs/{config.task}-{stamp}")

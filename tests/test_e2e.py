@@ -29,9 +29,10 @@ EPISODE_STEPS = 40
 def run_argv(run_dir: Path, steps: int) -> list[str]:
     return [sys.executable, "-m", "tadpole", "run", "--scorer", "mock", "--task", TASK,
             "--steps", str(steps), "--actors", "2", "--episode-steps", str(EPISODE_STEPS),
-            "--eval-every", "4", "--checkpoint-every", "80", "--run-dir", str(run_dir),
+            "--checkpoint-every", "80", "--run-dir", str(run_dir),
             "--no-progress", "--set", "seed_steps=80", "batch_size=32", "num_samples=64",
-            "num_elites=8", "iterations=2", "updates_per_step=0.25"]  # fmt: skip
+            "num_elites=8", "iterations=2", "updates_per_step=0.25", "eval_freq=160",
+            "eval_episodes=1"]  # fmt: skip
 
 
 def start(run_dir: Path, steps: int) -> subprocess.Popen[str]:
@@ -56,7 +57,7 @@ def delivered(run_dir: Path) -> dict[str, int]:
 
 
 def check_exactly_once(run_dir: Path) -> list:
-    episodes = list(EpisodeLog(run_dir / "episodes.log"))
+    episodes = list(EpisodeLog(run_dir / "episodes.log", readonly=True))
     by_actor: dict[str, list[int]] = defaultdict(list)
     for ep in episodes:
         by_actor[ep.actor_id].append(ep.episode)
@@ -130,7 +131,7 @@ def wait_for(predicate, timeout: float, what: str) -> None:
 
 def logged_steps(run_dir: Path) -> int:
     try:
-        log = EpisodeLog(run_dir / "episodes.log")
+        log = EpisodeLog(run_dir / "episodes.log", readonly=True)
     except OSError:
         return 0
     steps = log.steps

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import json
 import os
 import signal
 import subprocess
@@ -90,7 +92,7 @@ def test_an_ack_means_the_episode_is_on_disk_and_resends_are_dropped(learner, tm
     server, stub = learner(train=False)
     ack = put(stub, episode("a", 0))
     assert (ack.duplicate, ack.env_steps) == (False, 20)
-    stored = list(EpisodeLog(tmp_path / "run" / "episodes.log"))  # a second reader, from disk
+    stored = list(EpisodeLog(tmp_path / "run" / "episodes.log", readonly=True))  # from disk
     assert [(e.actor_id, e.episode) for e in stored] == [("a", 0)]
     again = put(stub, episode("a", 0))
     assert (again.duplicate, again.env_steps) == (True, 20)
@@ -225,3 +227,188 @@ def test_weights_are_published_as_safetensors_for_actors_that_plan_locally(learn
         learner_pb2.GetWeightsRequest(have_version=weights.version), timeout=10
     )
     assert current.version == weights.version and not current.safetensors  # nothing to resend
+
+
+def test_act_plans_while_an_update_is_in_progress(learner, monkeypatch):
+    """Acting never waits behind training: with an update held open, Act still answers."""
+    from tadpole.learner.tdmpc import TDMPC
+
+    in_update, release = threading.Event(), threading.Event()
+    real_update = TDMPC.update
+
+    def held_update(self, replay, step):
+        in_update.set()
+        assert release.wait(120), "the test never released the update"
+        return real_update(self, replay, step)
+
+    monkeypatch.setattr(TDMPC, "update", held_update)
+    server, stub = learner()
+    put(stub, episode("a", 0, steps=40))  # seed_steps reached: the trainer starts an update
+    assert in_update.wait(60)
+    version = server.learner._planner
+    try:
+        planned = act(stub, np.zeros((2, 5), np.float32))  # answered while the update waits
+        assert not planned.random and list(planned.shape) == [2, 1]
+        assert server.learner.updates == 0  # the update is still in progress
+    finally:
+        release.set()
+    deadline = time.monotonic() + 60
+    while server.learner.updates < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert server.learner._planner is not version  # a fresh snapshot after the update
+
+
+def test_a_dead_training_thread_turns_health_not_serving_and_the_learner_exits_1(
+    tmp_path, monkeypatch
+):
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from tadpole.learner import process
+    from tadpole.learner.tdmpc import TDMPC
+
+    def broken_update(self, replay, step):
+        raise RuntimeError("injected: a broken update")
+
+    monkeypatch.setattr(TDMPC, "update", broken_update)
+    port_file = tmp_path / "port"
+    config = LearnConfig(task=TASK, run_dir=str(tmp_path / "run"), port=0, set=SMALL,
+                         preset="cpu-small", tensorboard=False,
+                         port_file=str(port_file))  # fmt: skip
+    servers: list[LearnerServer] = []
+    real_server = process.LearnerServer
+
+    def keep(config):
+        servers.append(real_server(config))
+        return servers[-1]
+
+    monkeypatch.setattr(process, "LearnerServer", keep)
+    code: list[int] = []
+    thread = threading.Thread(target=lambda: code.append(process.run(config)))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not port_file.exists():
+            assert thread.is_alive() and time.monotonic() < deadline
+            time.sleep(0.05)
+        channel = grpc.insecure_channel(f"127.0.0.1:{int(port_file.read_text())}")
+        stub = learner_pb2_grpc.LearnerServiceStub(channel)
+        health = health_pb2_grpc.HealthStub(channel)
+        check = health_pb2.HealthCheckRequest(service="tadpole.v1.LearnerService")
+        assert health.Check(check, timeout=10).status == health_pb2.HealthCheckResponse.SERVING
+        put(stub, episode("a", 0, steps=40))  # seeded: the first update raises
+        assert servers[0].failed.wait(60)
+        status = health.Check(check, timeout=10).status
+        assert status == health_pb2.HealthCheckResponse.NOT_SERVING
+        channel.close()
+    finally:
+        thread.join(120)
+    assert code == [1]
+
+
+def _checkpointed_learner(run_dir, **overrides):
+    from tadpole.learner.process import Learner
+
+    values = {"task": TASK, "run_dir": str(run_dir), "port": 0, "set": SMALL,
+              "preset": "cpu-small", "tensorboard": False, "fsync": False,
+              "checkpoint_every": 10**9}  # fmt: skip
+    return Learner(LearnConfig(**{**values, **overrides}))
+
+
+class _Crash(BaseException):
+    """Stands in for SIGKILL: raised by the k-th file-system step of a checkpoint."""
+
+
+def test_a_kill_at_any_point_of_a_checkpoint_resumes_from_a_whole_one(tmp_path, monkeypatch):
+    import shutil
+
+    from tadpole.learner import process
+
+    run_dir = tmp_path / "run"
+    lr = _checkpointed_learner(run_dir)
+    for i in range(3):
+        lr.put_episode(episode("a", i))
+    for _ in range(2):
+        lr.train_step()
+    lr.checkpoint()  # the old checkpoint: 2 updates
+    lr.train_step()  # the new one will have 3
+    steps = {"rename": os.rename, "replace": os.replace, "symlink": os.symlink,
+             "rmtree": shutil.rmtree, "fsync": os.fsync, "unlink": os.unlink}  # fmt: skip
+    outcomes = set()
+    for k in range(100):
+        count = [0]
+
+        def step(name, real, count=count, k=k):
+            def wrapped(*args, **kwargs):
+                count[0] += 1
+                if count[0] == k + 1:
+                    raise _Crash(name)
+                return real(*args, **kwargs)
+
+            return wrapped
+
+        for name, real in steps.items():
+            target = shutil if name == "rmtree" else os
+            monkeypatch.setattr(target, name, step(name, real))
+        try:
+            lr.checkpoint()
+            crashed = False
+        except _Crash:
+            crashed = True
+        finally:
+            monkeypatch.undo()
+        again = _checkpointed_learner(run_dir)
+        assert again.updates in (2, 3), f"crash at step {k}: resumed with {again.updates} updates"
+        outcomes.add(again.updates)
+        again.close()
+        if not crashed:
+            break
+        # Put the old checkpoint back as the newest for the next crash point.
+        for p in run_dir.glob("checkpoint-*"):
+            if json.loads((p / "learner.json").read_text())["updates"] == 3:
+                shutil.rmtree(p)
+        assert process.latest_checkpoint(run_dir) is not None
+    else:
+        raise AssertionError("the checkpoint never completed")
+    assert outcomes == {2, 3} and k > 5  # both sides of the switch were hit
+    assert (run_dir / "checkpoint" / "learner.json").exists()  # the pointer to the newest
+    assert len(list(run_dir.glob("checkpoint-*"))) == 1  # older versions are gone
+    lr.close()
+
+
+def test_evaluation_rounds_every_eval_freq_steps_give_a_success_rate_with_its_count(learner):
+    server, stub = learner(train=False, set=SMALL + ["eval_freq=40", "eval_episodes=3"])
+    asked = [put(stub, episode("a", i)).request_eval for i in range(2)]  # 40 env steps
+    assert asked == [False, True]  # the round opens at 40 steps
+    asked += [put(stub, episode(w, 9, steps=1)).request_eval for w in ("b", "c", "d")]
+    assert asked[2:] == [True, True, False]  # 3 episodes asked for, then no more
+    for actor, success in (("a", True), ("b", False), ("c", True)):
+        ep = episode(actor, 100, eval=True)
+        ep.success[-1] = success
+        put(stub, ep)
+    ep = episode("final", 0, eval=True)  # an unasked (eval-only) actor: its own round
+    put(stub, ep)
+    server.stop()
+    rows = list(csv.DictReader(open(server.learner.run_dir / "eval.csv")))
+    assert [(r["source"], r["episodes"], r["successes"], r["success_rate"]) for r in rows] == [
+        ("schedule", "3", "2", "0.6667"),
+        ("final", "1", "0", "0.0000"),  # written at shutdown with its real count
+    ]
+    assert rows[0]["env_steps"] == "40"
+
+
+def test_the_learner_needs_its_token_when_it_has_one_and_health_stays_open(learner):
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    server, stub = learner(train=False, token="s3cret")
+    with pytest.raises(grpc.RpcError) as e:
+        act(stub, np.zeros((1, 5), np.float32))
+    assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    channel = grpc.insecure_channel(f"127.0.0.1:{server.port}")
+    health = health_pb2_grpc.HealthStub(channel)
+    assert health.Check(health_pb2.HealthCheckRequest(), timeout=10).status == 1
+    authed = learner_pb2_grpc.LearnerServiceStub(channel)
+    info = authed.GetInfo(
+        learner_pb2.LearnerInfoRequest(), metadata=[("authorization", "Bearer s3cret")], timeout=10
+    )
+    assert info.obs_dim == 5
+    channel.close()

@@ -86,6 +86,8 @@ def test_presets_match_the_papers_table():
     assert (hum.iterations, hum.latent_dim, hum.lr, hum.batch_size) == (12, 100, 1e-3, 512)
     assert (dog.iterations, dog.latent_dim, dog.lr, dog.batch_size) == (8, 100, 3e-4, 2048)
     assert (mw.iterations, mw.latent_dim, mw.train_steps) == (6, 50, 700_000)
+    assert (mw.eval_freq, mw.eval_episodes) == (20_000, 30)  # success rate over 30 every 20k
+    assert (d.eval_freq, d.eval_episodes, d.train_steps) == (10_000, 10, 2_000_000)
     assert preset_for("humanoid-walk") == hum and preset_for("dog-run") == dog
     assert preset_for("mw-door-open") == mw and preset_for("cartpole-swingup") == d
     assert PRESETS["cpu-small"].num_samples < d.num_samples

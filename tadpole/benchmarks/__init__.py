@@ -15,12 +15,15 @@ BENCHMARKS = {
     "video": "tadpole.benchmarks.video",
     "actor": "tadpole.benchmarks.actor",
     "learner": "tadpole.benchmarks.learner",
+    "act-burst": "tadpole.benchmarks.act_burst",
+    "job": "tadpole.benchmarks.job",
 }
 
 
 def run(name: str, argv: list[str]) -> int:
     """Run one benchmark (or `all` of the CPU ones) with its own argv."""
-    names = [n for n in BENCHMARKS if n != "gpu-unet"] if name == "all" else [name]
+    heavy = ("gpu-unet", "job")  # a GPU; a whole `tadpole run`
+    names = [n for n in BENCHMARKS if n not in heavy] if name == "all" else [name]
     for n in names:
         if n not in BENCHMARKS:
             raise SystemExit(f"unknown benchmark {n!r}; choose from {', '.join(BENCHMARKS)}, all")

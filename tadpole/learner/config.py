@@ -41,17 +41,28 @@ class TDMPCConfig:
     )
     train_steps: int = field(
         default=2_000_000,
-        metadata={"help": "agent steps to train for (the paper: 2M; Meta-World 700k)"},
+        metadata={
+            "help": "agent steps to train for (the paper: 2M; Meta-World 700k): the learner "
+            "makes no updates past it; `tadpole run` runs this long unless --steps says"
+        },
     )
     updates_per_step: float = field(
         default=1.0,
         metadata={"help": "gradient updates per environment step received (official: 1)"},
     )
     eval_freq: int = field(
-        default=10_000, metadata={"help": "evaluate every this many env steps (official)"}
+        default=10_000,
+        metadata={
+            "help": "an evaluation round every this many env steps (official; Meta-World 20k): "
+            "the learner asks actors for eval_episodes evaluation episodes"
+        },
     )
     eval_episodes: int = field(
-        default=10, metadata={"help": "episodes per evaluation (official; Meta-World 30)"}
+        default=10,
+        metadata={
+            "help": "episodes per evaluation round, whose success rate goes to eval.csv "
+            "(official 10; Meta-World 30); also the runner's final evaluation"
+        },
     )
     # --- replay -----------------------------------------------------------------------------
     max_buffer_size: int = field(
@@ -171,6 +182,9 @@ class TDMPCConfig:
             "batch_size",
             "update_freq",
             "max_buffer_size",
+            "train_steps",
+            "eval_freq",
+            "eval_episodes",
         )
         for name in positive:
             value = getattr(self, name)
@@ -222,12 +236,18 @@ PRESETS: dict[str, TDMPCConfig] = {
     "default": DEFAULT,
     "humanoid": dataclasses.replace(DEFAULT, iterations=12, latent_dim=100, lr=1e-3),
     "dog": dataclasses.replace(DEFAULT, iterations=8, latent_dim=100, lr=3e-4, batch_size=2048),
-    "metaworld": dataclasses.replace(DEFAULT, train_steps=700_000, eval_episodes=30),
+    # The paper: 700k steps; success rate over 30 evaluation episodes every 20k env steps.
+    "metaworld": dataclasses.replace(
+        DEFAULT, train_steps=700_000, eval_freq=20_000, eval_episodes=30
+    ),
     # Not the paper's: for tests and CPU demos on small tasks. About 30 ms of one CPU core
     # per update and per plan at cartpole sizes (5 states, 1 action) on the dev machine.
     "cpu-small": dataclasses.replace(
         DEFAULT,
         seed_steps=1000,
+        train_steps=2000,
+        eval_freq=1000,
+        eval_episodes=1,
         horizon_schedule_steps=5000,
         std_schedule_steps=5000,
         iterations=4,
@@ -283,7 +303,11 @@ class LearnConfig:
     )
     device: str = field(default="cpu", metadata={"help": "torch device for model and planning"})
     threads: int = field(
-        default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 suits a busy CPU)"}
+        default=0,
+        metadata={
+            "help": "torch CPU threads, intra- and inter-op (0: OMP_NUM_THREADS if set, as "
+            "`tadpole run` sets it, else the cores available)"
+        },
     )
     seed: int = field(default=0, metadata={"help": "seed of the model, replay and planner"})
     max_act_batch: int = field(
@@ -294,10 +318,6 @@ class LearnConfig:
     )
     checkpoint_every: int = field(
         default=5000, metadata={"help": "write a checkpoint every this many env steps"}
-    )
-    eval_every: int = field(
-        default=0,
-        metadata={"help": "ask for an evaluation episode every N training episodes (0: never)"},
     )
     publish_every: int = field(
         default=100, metadata={"help": "publish policy weights every N updates (GetWeights)"}
@@ -314,6 +334,17 @@ class LearnConfig:
         },
     )
     max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
+    token: str | None = field(
+        default=None,
+        metadata={
+            "help": "shared bearer token that LearnerService calls need (health stays open); "
+            "default: $TADPOLE_TOKEN"
+        },
+    )
+    tls_cert: str | None = field(
+        default=None, metadata={"help": "PEM certificate chain: serve over TLS (with --tls-key)"}
+    )
+    tls_key: str | None = field(default=None, metadata={"help": "PEM private key for --tls-cert"})
 
     def tdmpc(self) -> TDMPCConfig:
         """The preset for the task (or the named one) with the KEY=VALUE overrides applied."""

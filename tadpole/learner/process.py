@@ -24,8 +24,10 @@ import csv
 import dataclasses
 import json
 import logging
+import os
 import shutil
 import signal
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -40,21 +42,30 @@ import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
+from tadpole.common.auth import (
+    TOKEN_ENV,
+    TokenInterceptor,
+    read_tls_files,
+    server_credentials,
+    validate_token,
+)
+from tadpole.common.batcher import BatcherClosed, DynamicBatcher, QueueFull
+from tadpole.common.episodes import Episode, EpisodeError, decode_episode
+from tadpole.common.threads import configure_torch
 from tadpole.config import from_args
-from tadpole.episodes import Episode, EpisodeError, decode_episode
 from tadpole.learner.config import LearnConfig, build_parser
 from tadpole.learner.config import apply_overrides as apply_overrides  # re-exported
 from tadpole.learner.episode_log import EpisodeLog
 from tadpole.learner.replay import ReplayBuffer
 from tadpole.learner.tdmpc import TDMPC, load_checkpoint, save_checkpoint
 from tadpole.protos import learner_pb2, learner_pb2_grpc
-from tadpole.server.batcher import BatcherClosed, DynamicBatcher, QueueFull
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = "tadpole.v1.LearnerService"
 CHECKPOINT = "checkpoint"
 METRICS_CSV = "metrics.csv"
+EVAL_CSV = "eval.csv"
 
 
 @dataclass
@@ -92,24 +103,73 @@ def _decode_states(request: learner_pb2.ActRequest, obs_dim: int, max_rows: int)
     return states
 
 
+def _checkpoint_versions(run_dir: Path) -> list[int]:
+    """The version numbers N of the RUN_DIR/checkpoint-N folders, ascending."""
+    prefix = f"{CHECKPOINT}-"
+    out = []
+    for p in run_dir.glob(f"{prefix}*"):
+        number = p.name[len(prefix) :]
+        if number.isdigit() and p.is_dir():
+            out.append(int(number))
+    return sorted(out)
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The newest whole checkpoint of a run folder, or None.
+
+    A version folder appears only by the atomic rename of a fully written (fsynced)
+    temporary folder, so every checkpoint-N is whole; the highest N is the newest. A run
+    from before versioned checkpoints has a plain RUN_DIR/checkpoint folder instead.
+    """
+    versions = _checkpoint_versions(run_dir)
+    if versions:
+        return run_dir / f"{CHECKPOINT}-{versions[-1]:06d}"
+    legacy = run_dir / CHECKPOINT
+    if not legacy.is_symlink() and (legacy / "learner.json").exists():
+        return legacy
+    return None
+
+
+def _write_synced(path: Path, text: str) -> None:
+    with open(path, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 class Learner:
     """The TD-MPC agent, its replay buffer, the episode log and the counters; thread-safe."""
 
     def __init__(self, config: LearnConfig):
-        from tadpole.actor.envs import make_env
+        from tadpole.common.tasks import task_sizes
 
         self.config = config
         self.run_dir = Path(config.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        env = make_env(config.task)
-        self.obs_dim = int(env.observation_space.shape[0])
-        self.action_dim = int(env.action_space.shape[0])
-        self.episode_steps = int(env.max_episode_steps)
-        self.prompt = config.prompt or env.default_prompt
-        env.close()
+        sizes = task_sizes(config.task)  # the task table: no env (no MuJoCo) needed
+        if sizes is not None:
+            self.obs_dim, self.action_dim = sizes.obs_dim, sizes.action_dim
+            self.episode_steps = sizes.episode_steps
+            self.prompt = config.prompt or ""  # "": each actor uses the task's default prompt
+        else:  # a suite task outside the table: only a built env knows its sizes
+            from tadpole.actor.envs import make_env
+
+            env = make_env(config.task)
+            self.obs_dim = int(env.observation_space.shape[0])
+            self.action_dim = int(env.action_space.shape[0])
+            self.episode_steps = int(env.max_episode_steps)
+            self.prompt = config.prompt or env.default_prompt
+            env.close()
         self.cfg = config.tdmpc()
-        if config.threads:
-            torch.set_num_threads(config.threads)
+        self.threads = configure_torch(config.threads or None)  # (intra, inter-op, from where)
         torch.manual_seed(config.seed)
         self.device = torch.device(config.device)
         self.agent = TDMPC(
@@ -125,13 +185,17 @@ class Learner:
         )
         self._lock = threading.RLock()  # the model, the replay buffer and the counters
         self._new_data = threading.Condition(self._lock)
+        # Acting never takes the lock: it plans from a frozen copy of the model that the
+        # training thread swaps in after each update, with its own generator (one plan at a
+        # time: the Act batcher has one worker).
+        self._plan_generator = torch.Generator(device=self.device).manual_seed(config.seed + 2)
+        self._planner = self.agent.planner(self._plan_generator)
         self._rng = np.random.default_rng(config.seed + 7919)
         self._plans: dict[tuple[str, int], torch.Tensor] = {}
         self.env_steps = 0
         self.updates = 0
         self.train_episodes = 0
         self.log_records = 0
-        self._eval_due = 0
         self._ckpt_steps = 0
         self._weights: tuple[int, bytes] = (0, b"")
         self._last_losses: dict[str, float] = {}
@@ -139,6 +203,9 @@ class Learner:
         self.log = EpisodeLog(self.run_dir / "episodes.log", fsync=config.fsync)
         self._resume()
         self._metrics = _MetricsWriter(self.run_dir, config.tensorboard)
+        self.evaluations = Evaluations(
+            self.run_dir / EVAL_CSV, self.cfg.eval_freq, self.cfg.eval_episodes, self.env_steps
+        )
         self._write_config()
 
     # --- durability -------------------------------------------------------------------------
@@ -156,11 +223,12 @@ class Learner:
         (self.run_dir / "learner.json").write_text(json.dumps(doc, indent=2) + "\n")
 
     def _resume(self) -> None:
-        """Rebuild the replay buffer from the log and the agent from the checkpoint."""
-        ckpt = self.run_dir / CHECKPOINT
+        """Rebuild the replay buffer from the log and the agent from the newest checkpoint."""
+        found = latest_checkpoint(self.run_dir)
+        ckpt = found or self.run_dir / CHECKPOINT
         meta: dict[str, Any] = {}
-        if (ckpt / "learner.json").exists():
-            meta = json.loads((ckpt / "learner.json").read_text())
+        if found is not None:
+            meta = json.loads((found / "learner.json").read_text())
         at_checkpoint = int(meta.get("log_records", 0))
         loaded = False
         for i, ep in enumerate(self.log):
@@ -189,11 +257,20 @@ class Learner:
         self.updates = int(meta["updates"])
         self._ckpt_steps = int(meta["env_steps"])
         self._rng.bit_generator.state = meta["act_rng"]
+        if "plan_generator" in meta:
+            state = torch.tensor(meta["plan_generator"], dtype=torch.uint8)
+            self._plan_generator.set_state(state)
+        self._planner = self.agent.planner(self._plan_generator)
 
     def checkpoint(self) -> Path:
-        """Write the checkpoint atomically (a new folder renamed over the old one)."""
+        """Write a checkpoint; the switch to it is one atomic rename, so a kill at any point
+        leaves the previous checkpoint or the new one, whole (see `latest_checkpoint`).
+
+        RUN_DIR/checkpoint-N/ holds version N; RUN_DIR/checkpoint is a symlink to the newest
+        one (for people and tools; resume does not need it). Older versions are removed once
+        the new one is in place.
+        """
         with self._lock:
-            ckpt = self.run_dir / CHECKPOINT
             tmp = self.run_dir / f"{CHECKPOINT}.tmp"
             shutil.rmtree(tmp, ignore_errors=True)
             tmp.mkdir()
@@ -203,17 +280,26 @@ class Learner:
                 "env_steps": self.env_steps,
                 "log_records": self.log_records,
                 "act_rng": self._rng.bit_generator.state,
+                "plan_generator": self._plan_generator.get_state().tolist(),
                 "time": time.time(),
             }
-            (tmp / "learner.json").write_text(json.dumps(meta) + "\n")
-            old = self.run_dir / f"{CHECKPOINT}.old"
-            shutil.rmtree(old, ignore_errors=True)
-            if ckpt.exists():
-                ckpt.rename(old)
-            tmp.rename(ckpt)
-            shutil.rmtree(old, ignore_errors=True)
+            _write_synced(tmp / "learner.json", json.dumps(meta) + "\n")
+            versions = _checkpoint_versions(self.run_dir)
+            number = max(versions, default=0) + 1
+            target = self.run_dir / f"{CHECKPOINT}-{number:06d}"
+            os.rename(tmp, target)  # the switch: from here on, resume finds this version
+            _fsync_dir(self.run_dir)
+            link, pointer = self.run_dir / f"{CHECKPOINT}.link", self.run_dir / CHECKPOINT
+            link.unlink(missing_ok=True)
+            os.symlink(target.name, link)
+            if pointer.is_dir() and not pointer.is_symlink():  # a run from before versions
+                shutil.rmtree(pointer)
+            os.replace(link, pointer)
+            _fsync_dir(self.run_dir)
+            for old in versions:
+                shutil.rmtree(self.run_dir / f"{CHECKPOINT}-{old:06d}", ignore_errors=True)
             self._ckpt_steps = self.env_steps
-            return ckpt
+            return target
 
     # --- episodes ---------------------------------------------------------------------------
 
@@ -240,12 +326,13 @@ class Learner:
                 return True, False
             self._ingest(ep)
             self._rate.add(ep.steps if not ep.eval else 0)
-            request_eval = False
-            if not ep.eval and self.config.eval_every:
-                self._eval_due += 1
-                if self._eval_due >= self.config.eval_every:
-                    self._eval_due = 0
-                    request_eval = True
+            if ep.eval:
+                self.evaluations.add(ep, self.env_steps, self.updates)
+                request_eval = False
+            else:
+                request_eval = self.evaluations.after_train_episode(
+                    ep.actor_id, self.env_steps, self.updates
+                )
             self._new_data.notify_all()
         self._metrics.episode(self, ep)
         return False, request_eval
@@ -255,8 +342,7 @@ class Learner:
     def act_batch(self, items: Sequence[_ActItem]) -> list[tuple[np.ndarray, bool]]:
         """Plan for every state of every request in one MPPI call per mode (explore/eval)."""
         out: list[tuple[np.ndarray, bool] | None] = [None] * len(items)
-        with self._lock:
-            seeding = self.env_steps < self.cfg.seed_steps
+        seeding = self.env_steps < self.cfg.seed_steps  # no lock: acting never waits on training
         groups: dict[bool, list[int]] = {}
         for i, item in enumerate(items):
             if seeding and not item.eval:
@@ -288,8 +374,8 @@ class Learner:
             ]
             prev_mean = torch.stack(rows)
             has_prev = torch.tensor(usable, dtype=torch.bool)
-        with self._lock, torch.no_grad():
-            actions, mean = self.agent.plan(
+        with torch.no_grad():  # the planner is a snapshot: training goes on meanwhile
+            actions, mean = self._planner.plan(
                 obs,
                 step=self.env_steps,
                 eval_mode=eval_mode,
@@ -307,11 +393,13 @@ class Learner:
     def updates_due(self) -> int:
         if not self.config.train or self.env_steps < self.cfg.seed_steps:
             return 0
-        return int(self.env_steps * self.cfg.updates_per_step) - self.updates
+        steps = min(self.env_steps, self.cfg.train_steps)  # no updates past train_steps
+        return int(steps * self.cfg.updates_per_step) - self.updates
 
     def train_step(self) -> dict[str, float]:
         with self._lock:
             losses = self.agent.update(self.replay, step=self.env_steps)
+            self._planner = self.agent.planner(self._plan_generator)  # swapped between updates
             self.updates += 1
             self._last_losses = losses
             if self.updates % self.config.publish_every == 0:
@@ -364,6 +452,7 @@ class Learner:
             }
 
     def close(self) -> None:
+        self.evaluations.close()
         self._metrics.close()
         self.log.close()
 
@@ -398,6 +487,117 @@ class _Rate:
         if len(recent) < 2:
             return 0.0
         return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-6)
+
+
+@dataclass
+class _Round:
+    number: int
+    env_steps: int  # when the round was opened
+    updates: int
+    source: str  # "schedule" (every eval_freq env steps) or the actor id that ran it unasked
+    requests_left: int = 0
+    episodes: int = 0
+    successes: int = 0
+    gt_return: float = 0.0
+    text_return: float = 0.0
+
+
+class Evaluations:
+    """Evaluation rounds and their success rates, one row per round in RUN_DIR/eval.csv.
+
+    Every `eval_freq` env steps a round opens: the next `eval_episodes` training-episode acks
+    ask their actor for an evaluation episode (`request_eval`), and the round closes once
+    `eval_episodes` of those arrive (the paper's Meta-World protocol: 30 episodes every 20k
+    env steps). Evaluation episodes from an actor nobody asked (an `--eval-only` actor, the
+    runner's final evaluation) form that actor's own round of `eval_episodes`. A round still
+    open at shutdown is written with the episodes it has: every row says its episode count.
+    Evaluation episodes arriving after their round closed are in metrics.csv only.
+    """
+
+    FIELDS = ["round", "source", "env_steps", "updates", "episodes", "successes",
+              "success_rate", "gt_return", "text_return", "time"]  # fmt: skip
+
+    def __init__(self, path: Path, eval_freq: int, eval_episodes: int, env_steps: int):
+        if eval_freq < 1 or eval_episodes < 1:
+            raise ValueError("eval_freq and eval_episodes must be positive")
+        self.path = path
+        self.eval_freq, self.eval_episodes = eval_freq, eval_episodes
+        self.next_at = (env_steps // eval_freq + 1) * eval_freq
+        self._number = self._rows_on_disk()
+        self._scheduled: list[_Round] = []  # open, oldest first
+        self._asked: dict[str, _Round] = {}  # actor -> the round it was last asked for
+        self._unasked: dict[str, _Round] = {}  # actor -> its own open round
+        self._lock = threading.Lock()
+
+    def _rows_on_disk(self) -> int:
+        if not self.path.exists():
+            return 0
+        with open(self.path, newline="") as f:
+            return sum(1 for _ in csv.DictReader(f))
+
+    def _open(self, source: str, env_steps: int, updates: int) -> _Round:
+        self._number += 1
+        return _Round(self._number, env_steps, updates, source)
+
+    def after_train_episode(self, actor_id: str, env_steps: int, updates: int) -> bool:
+        """Note a training episode's steps; True when its actor should run an evaluation."""
+        with self._lock:
+            if env_steps >= self.next_at:
+                r = self._open("schedule", env_steps, updates)
+                r.requests_left = self.eval_episodes
+                self._scheduled.append(r)
+                while self.next_at <= env_steps:
+                    self.next_at += self.eval_freq
+            for r in self._scheduled:
+                if r.requests_left > 0:
+                    r.requests_left -= 1
+                    self._asked[actor_id] = r
+                    return True
+            return False
+
+    def add(self, ep: Episode, env_steps: int, updates: int) -> None:
+        """Count an evaluation episode into its round; write the round once it is full."""
+        with self._lock:
+            r = self._asked.get(ep.actor_id)
+            if r is None:
+                r = self._unasked.get(ep.actor_id)
+                if r is None:
+                    r = self._unasked[ep.actor_id] = self._open(ep.actor_id, env_steps, updates)
+            elif r.episodes >= self.eval_episodes:
+                return  # a late one: its round is written
+            r.episodes += 1
+            r.successes += int(bool(ep.success.any()))
+            r.gt_return += ep.gt_return
+            r.text_return += ep.text_return
+            if r.episodes >= self.eval_episodes:
+                self._write(r)
+                if r in self._scheduled:
+                    self._scheduled.remove(r)
+                if self._unasked.get(ep.actor_id) is r:
+                    del self._unasked[ep.actor_id]
+
+    def _write(self, r: _Round) -> None:
+        new = not self.path.exists()
+        with open(self.path, "a", newline="") as f:
+            out = csv.DictWriter(f, self.FIELDS)
+            if new:
+                out.writeheader()
+            n = max(r.episodes, 1)
+            out.writerow({
+                "round": r.number, "source": r.source, "env_steps": r.env_steps,
+                "updates": r.updates, "episodes": r.episodes, "successes": r.successes,
+                "success_rate": f"{r.successes / n:.4f}", "gt_return": f"{r.gt_return / n:.4f}",
+                "text_return": f"{r.text_return / n:.4f}", "time": f"{time.time():.3f}",
+            })  # fmt: skip
+
+    def close(self) -> None:
+        """Write the rounds still open, with the episodes they got."""
+        with self._lock:
+            for r in [*self._scheduled, *self._unasked.values()]:
+                if r.episodes:
+                    self._write(r)
+            self._scheduled.clear()
+            self._unasked.clear()
 
 
 class _MetricsWriter:
@@ -551,8 +751,13 @@ class LearnerServer:
         self.learner = Learner(config)
         self.servicer = LearnerServicer(self.learner, config)
         size = int(config.max_message_mb * 2**20)
+        interceptors = []
+        if config.token is not None:  # health stays open for orchestrators
+            interceptors.append(TokenInterceptor(config.token, {SERVICE_NAME}))
+        self._credentials = server_credentials(config.tls_cert, config.tls_key)
         self.grpc = grpc.server(
             futures.ThreadPoolExecutor(32, thread_name_prefix="tadpole-learn"),
+            interceptors=interceptors,
             options=[
                 ("grpc.max_receive_message_length", size),
                 ("grpc.max_send_message_length", size),
@@ -563,12 +768,18 @@ class LearnerServer:
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
         self._stop = threading.Event()
+        self.failed = threading.Event()
+        """Set when the training thread died: health is NOT_SERVING and `run` exits with 1."""
+        self.failure: BaseException | None = None
         self._trainer = threading.Thread(target=self._train, name="tadpole-train", daemon=True)
         self.port = 0
 
     def start(self) -> int:
         address = f"{self.config.host}:{self.config.port}"
-        self.port = self.grpc.add_insecure_port(address)
+        if self._credentials is not None:
+            self.port = self.grpc.add_secure_port(address, self._credentials)
+        else:
+            self.port = self.grpc.add_insecure_port(address)
         if self.port == 0:
             raise OSError(f"could not listen on {address}")
         self.grpc.start()
@@ -585,8 +796,15 @@ class LearnerServer:
                 else:
                     self.learner.wait_for_data(0.2)
                 self.learner.maybe_checkpoint()
-        except Exception:
-            log.exception("the training thread failed; the learner keeps serving, not training")
+        except Exception as e:
+            # A learner that no longer learns must say so and go: health turns NOT_SERVING
+            # and `run` exits non-zero, so the supervisor (compose, Ray, the runner) restarts
+            # it from its checkpoint and episode log.
+            log.exception("the training thread failed; the learner stops")
+            self.failure = e
+            for name in ("", SERVICE_NAME):
+                self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+            self.failed.set()
 
     def stop(self, grace: float = 2.0) -> None:
         """Stop serving, finish the current update, write a final checkpoint."""
@@ -596,7 +814,8 @@ class LearnerServer:
         self._stop.set()
         self.learner.wake()
         self._trainer.join(60)
-        self.learner.checkpoint()
+        if not self.failed.is_set():  # after a failed update the agent may be half-updated
+            self.learner.checkpoint()
         self.learner.close()
 
 
@@ -611,7 +830,8 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
     print(
         f"tadpole learn: {config.task} on {config.host}:{port} ({lr.obs_dim}-d states, "
         f"{lr.action_dim}-d actions, {lr.episode_steps} steps/episode); run folder "
-        f"{config.run_dir}; {lr.log_records} episodes and {lr.env_steps} env steps on record",
+        f"{config.run_dir}; {lr.log_records} episodes and {lr.env_steps} env steps on record; "
+        f"torch threads {lr.threads[0]} intra-op, {lr.threads[1]} inter-op ({lr.threads[2]})",
         flush=True,
     )
     stop = stop or threading.Event()
@@ -619,7 +839,7 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop.set())
     last = 0.0
-    while not stop.wait(1.0):
+    while not stop.wait(1.0) and not server.failed.is_set():
         if config.exit_when_trained and _trained(lr, config):
             break
         if time.monotonic() - last > 10:
@@ -630,6 +850,15 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
                 f"{s['updates']:.0f} updates ({s['updates_per_s']:.1f}/s)",
                 flush=True,
             )
+    if server.failed.is_set():
+        print(
+            f"tadpole learn: the training thread failed ({server.failure!r}); exiting with "
+            f"code 1 (restart me: I resume from the last checkpoint and the episode log)",
+            file=sys.stderr,
+            flush=True,
+        )
+        server.stop()
+        return 1
     print("tadpole learn: shutting down (final checkpoint)", flush=True)
     server.stop()
     if config.exit_when_trained and not stop.is_set():
@@ -653,7 +882,17 @@ def _final_plot(run_dir: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper())
-    return run(from_args(LearnConfig, args))
+    config = from_args(LearnConfig, args)
+    if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
+        config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
+    try:
+        if config.token is not None:
+            validate_token(config.token)
+        read_tls_files(config.tls_cert, config.tls_key)
+    except ValueError as e:
+        print(f"tadpole learn: {e}", file=sys.stderr)
+        return 2
+    return run(config)
 
 
 if __name__ == "__main__":
