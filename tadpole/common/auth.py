@@ -28,6 +28,9 @@ import grpc
 TOKEN_ENV = "TADPOLE_TOKEN"
 """The environment variable that `tadpole serve`, `learn` and `score` read a token from."""
 
+ALLOW_NO_TOKEN_ENV = "TADPOLE_ALLOW_NO_TOKEN"
+"""Set to 1 to let `tadpole serve` listen beyond loopback without a token (read once, there)."""
+
 AUTH_KEY = "authorization"
 """The gRPC metadata key (lower-case, as gRPC delivers it) and HTTP header of the token."""
 

@@ -54,11 +54,14 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 import tadpole
+from tadpole.common.serve_config import ServeConfig
 from tadpole.server.auth import http_token_guard, read_tls_files
 from tadpole.server.batcher import BatcherClosed, DeadlineExpired, QueueFull
-from tadpole.server.requests import InvalidRequest
+from tadpole.server.requests import MAX_WEIGHT, InvalidRequest
+from tadpole.server.reward import VARIANTS
 from tadpole.server.scorer import FrameTerms, ScoreJob
 from tadpole.server.service import ScoringCore
+from tadpole.server.transport import MAX_DETAIL_CHARS, Admission
 
 log = logging.getLogger("tadpole.server.http")
 
@@ -185,6 +188,12 @@ class _ScoreRequestFields(_Strict):
     noise_range: NoiseRange | None = Field(
         default=None, description="Noise-level range; absent or null: the server default."
     )
+    timestep_seeds: list[UInt64] = Field(
+        default_factory=list,
+        description="Empty (a frame's noise levels come from its seed) or one per frame: the "
+        "frame's noise levels come from this seed, its source noise still from its seed. Frames "
+        "sharing one share their noise levels (one per episode: one t per episode).",
+    )
     w_align: float | None = Field(
         default=None, description="Weight of symlog(w_align * align); absent: server default."
     )
@@ -293,7 +302,7 @@ class _Reject(Exception):
         self.headers = headers
 
 
-def _one_line(text: str, limit: int = 300) -> str:
+def _one_line(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
     text = " ".join(str(text).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -365,6 +374,7 @@ def _to_job(body: bytes, encoding: Encoding, core: ScoringCore) -> ScoreJob:
             noise_samples=request.noise_samples,
             variant=request.variant,
             negative_prompt=request.negative_prompt,
+            timestep_seeds=request.timestep_seeds,
         )
     except InvalidRequest as e:
         raise _Reject(422, str(e)) from None
@@ -416,18 +426,50 @@ def _encode(terms: FrameTerms, job: ScoreJob, encoding: Encoding) -> bytes:
         ) from None
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    """The whole body, or _Reject(413) as soon as it is known to exceed `limit` bytes."""
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise _Reject(413, f"body of {int(declared)} bytes exceeds the {limit}-byte limit")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise _Reject(413, f"body exceeds the {limit}-byte limit")
-        chunks.append(chunk)
-    return b"".join(chunks)
+class _BodyBudget:
+    """The request bytes one body holds in the server's `Admission` budget (released once)."""
+
+    def __init__(self, admission: Admission):
+        self.admission = admission
+        self.held = 0
+
+    def take(self, n: int) -> None:
+        refused = self.admission.try_bytes(n)
+        if refused is not None:
+            raise _Reject(429, f"{refused}; retry with backoff", {"Retry-After": "1"})
+        self.held += n
+
+    def release(self) -> None:
+        self.admission.release_bytes(self.held)
+        self.held = 0
+
+
+async def _read_body(request: Request, limit: int, budget: _BodyBudget, timeout_s: float) -> bytes:
+    """The whole body, or _Reject: 413 as soon as it is known to exceed `limit` bytes, 429
+    when the server holds too many request bytes already, 408 if not in within `timeout_s`."""
+    header = request.headers.get("content-length")
+    declared = int(header) if header is not None and header.isdigit() else None
+    known = declared is not None
+    if declared is not None:
+        if declared > limit:
+            raise _Reject(413, f"body of {declared} bytes exceeds the {limit}-byte limit")
+        budget.take(declared)
+
+    async def read() -> bytes:
+        chunks, size = [], 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise _Reject(413, f"body exceeds the {limit}-byte limit")
+            if not known:
+                budget.take(len(chunk))
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+    try:
+        return await asyncio.wait_for(read(), timeout_s)
+    except TimeoutError:
+        raise _Reject(408, f"the body was not received within {timeout_s:g} s") from None
 
 
 async def _until_disconnected(request: Request) -> None:
@@ -477,10 +519,15 @@ def _error(status: int, detail: str, headers: dict[str, str] | None = None) -> J
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     406: {"model": Error, "description": "Accept allows neither JSON nor msgpack"},
+    408: {"model": Error, "description": "The body did not arrive in time"},
     413: {"model": Error, "description": "Body larger than limits.max_message_bytes"},
     415: {"model": Error, "description": "Content-Type is neither JSON nor msgpack"},
     422: {"model": Error, "description": "Invalid request, with the one-line reason"},
-    429: {"model": Error, "description": "The batcher's queue is full; back off and retry"},
+    429: {
+        "model": Error,
+        "description": "The batcher's queue is full, or the server holds too many request "
+        "bytes; back off and retry",
+    },
     503: {"model": Error, "description": "The model is still loading (or the server stopping)"},
     504: {"model": Error, "description": "The deadline passed before the frames were scored"},
 }
@@ -510,10 +557,12 @@ def create_app(
     *,
     metrics: Metrics | None = None,
     token: str | None = None,
+    config: ServeConfig | None = None,
 ) -> FastAPI:
     """The HTTP app around `core()` (None while the model loads), sharing its batcher.
 
-    With `token`, scoring and info need it as a bearer token (401 otherwise).
+    With `token`, scoring and info need it as a bearer token (401 otherwise). The OpenAPI
+    schema states `config`'s limits (the loaded core's, or the defaults, when not given).
     """
     metrics = metrics if metrics is not None else Metrics()
     guard, unauthorized = _token_guard(token, metrics)
@@ -577,6 +626,7 @@ def create_app(
         timeouts = [t for t in (timeout_s, x_timeout_seconds) if t is not None]
         deadline = arrived + min(timeouts) if timeouts else None
         frames, status = 0, 500
+        budget: _BodyBudget | None = None
         try:
             c = current()
             if c is None:
@@ -588,8 +638,11 @@ def create_app(
             if coding != "identity":
                 raise _Reject(415, f"Content-Encoding {coding!r} is not supported")
             answer = _response_encoding(request.headers.get("accept"), encoding)
+            budget = _BodyBudget(c.admission)
             try:
-                body = await _read_body(request, c.config.max_message_bytes)
+                body = await _read_body(
+                    request, c.config.max_message_bytes, budget, c.config.http_body_timeout_s
+                )
             except ClientDisconnect:
                 raise _Reject(499, "client disconnected") from None
             if len(body) <= INLINE_DECODE_BYTES:
@@ -613,6 +666,8 @@ def create_app(
             status = e.status
             return _error(e.status, e.detail, e.headers)
         finally:
+            if budget is not None:
+                budget.release()
             metrics.observe_request("http", str(status), time.perf_counter() - started, frames)
 
     @app.get(
@@ -660,12 +715,71 @@ def create_app(
                 [(ScoreRequestJson, "validation"), (ScoreRequestMsgpack, "validation")],
                 ref_template="#/components/schemas/{model}",
             )
-            schema.setdefault("components", {}).setdefault("schemas", {}).update(defs["$defs"])
+            schemas = schema.setdefault("components", {}).setdefault("schemas", {})
+            schemas.update(defs["$defs"])
+            c = core()
+            limits_from = config or (c.config if c is not None else ServeConfig())
+            timesteps = c.scorer.info.num_train_timesteps if c is not None else 1000
+            state_limits(schemas, limits_from, timesteps)
             app.openapi_schema = schema
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+def state_limits(schemas: dict[str, Any], config: ServeConfig, timesteps: int = 1000) -> None:
+    """Write the server's limits into the score bodies' JSON schemas, in place.
+
+    A request that breaks a per-field limit is then schema-invalid too. What JSON Schema
+    cannot say (frames must hold N*H*W*3 bytes, seeds are none or N, low < high, and
+    negative_prompt goes with the contrastive variant only) is stated in the descriptions.
+    """
+    limits = config.limits
+    side = {"type": "integer", "minimum": 1, "maximum": limits.max_frame_side}
+    weight = {"type": "number", "minimum": 0, "maximum": MAX_WEIGHT}
+    chars = limits.max_prompt_chars
+    text = {"type": "string", "minLength": 1, "maxLength": chars, "pattern": r"\S"}
+    for name in ("ScoreRequestJson", "ScoreRequestMsgpack"):
+        props = schemas[name]["properties"]
+        props["prompt"].update(text)
+        props["shape"].update(
+            minItems=4,
+            maxItems=4,
+            prefixItems=[
+                {"type": "integer", "minimum": 1, "maximum": limits.max_request_frames},
+                side,
+                side,
+                {"type": "integer", "const": 3},
+            ],
+            description="(N, H, W, 3): N in [1, max_request_frames], H and W in [1, "
+            "max_frame_side]; frames must hold exactly N*H*W*3 bytes.",
+        )
+        props["seeds"]["maxItems"] = limits.max_request_frames
+        props["seeds"]["description"] += " Either none or exactly N."
+        props["timestep_seeds"]["maxItems"] = limits.max_request_frames
+        props["w_align"]["anyOf"][0] = dict(weight)
+        props["w_rec"]["anyOf"][0] = dict(weight)
+        props["noise_samples"]["maximum"] = min(limits.max_noise_samples, config.max_batch)
+        props["variant"]["anyOf"][0] = {"type": "string", "enum": ["", *VARIANTS]}
+        props["negative_prompt"]["anyOf"][0] = {
+            "type": "string",
+            "maxLength": limits.max_prompt_chars,
+        }
+        props["negative_prompt"]["description"] += (
+            " Non-blank with the contrastive variant (unless the server has a default); "
+            "absent, null or empty otherwise."
+        )
+        frames = props["frames"]
+        if name == "ScoreRequestJson":
+            frames["maxLength"] = 4 * -(-config.max_message_bytes // 3)
+            frames["pattern"] = "^[A-Za-z0-9+/]*={0,2}$"
+        else:
+            frames["maxLength"] = config.max_message_bytes
+    bounds = {"type": "integer", "minimum": 0, "maximum": timesteps}
+    schemas["NoiseRange"]["properties"]["low"].update(bounds)
+    schemas["NoiseRange"]["properties"]["high"].update(bounds)
+    schemas["NoiseRange"]["description"] += f" 0 <= low < high <= {timesteps}."
 
 
 def _token_guard(token: str | None, metrics: Metrics) -> tuple[list[Any], dict[int | str, Any]]:
@@ -686,10 +800,120 @@ def _token_guard(token: str | None, metrics: Metrics) -> tuple[list[Any], dict[i
 # --- serving -------------------------------------------------------------------------------
 
 
+class _RateLimitedLog:
+    """Logs one line per `every_s` at most, counting what it held back (no tracebacks)."""
+
+    def __init__(self, every_s: float = 10.0):
+        self.every_s = every_s
+        self._last = -float("inf")
+        self._held = 0
+
+    def __call__(self, message: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last < self.every_s:
+            self._held += 1
+            return
+        held, self._held, self._last = self._held, 0, now
+        suffix = f" ({held} more like it not logged)" if held else ""
+        log.warning(message + suffix, *args)
+
+
+def guarded_protocol(
+    header_timeout_s: float, body_timeout_s: float, max_connections: int
+) -> type[asyncio.Protocol]:
+    """uvicorn's h11 protocol with the bounds a server facing hostile clients needs.
+
+    - A connection must send a complete request head within `header_timeout_s` of opening,
+      or of its previous response (keep-alive), else it is closed: half-sent heads are not
+      held forever.
+    - A body still arriving `body_timeout_s` + 5 s after its head closes the connection (the
+      score route answers 408 at `body_timeout_s` already; this also covers routes that do not
+      read their body).
+    - Past `max_connections` open connections, a new one is closed as soon as it is accepted.
+    Refusals are logged at most once per 10 s, as one line.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    refused_log = _RateLimitedLog()
+    timeout_log = _RateLimitedLog()
+
+    class GuardedH11Protocol(H11Protocol):
+        _timer: asyncio.TimerHandle | None = None
+        _timer_state: object = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            if len(self.connections) > max_connections:
+                refused_log("HTTP: %d connections are open; closing new ones", max_connections)
+                transport.abort()
+                return
+            self._watch()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            self._watch()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._watch()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel()
+            super().connection_lost(exc)
+
+        def _cancel(self) -> None:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
+                self._timer_state = None
+
+        def _watch(self) -> None:
+            """(Re)arm the timer for the state the client is in: sending a head, or a body."""
+            state = self.conn.their_state
+            if state is self._timer_state or self.transport.is_closing():
+                return
+            self._cancel()
+            if state is h11.IDLE:
+                self._arm(state, header_timeout_s, "request head")
+            elif state is h11.SEND_BODY:
+                self._arm(state, body_timeout_s + 5.0, "request body")
+
+        def _arm(self, state: object, seconds: float, what: str) -> None:
+            self._timer_state = state
+            self._timer = self.loop.call_later(seconds, self._expire, state, seconds, what)
+
+        def _expire(self, state: object, seconds: float, what: str) -> None:
+            self._timer = None
+            self._timer_state = None
+            if self.conn.their_state is not state or self.transport.is_closing():
+                self._watch()
+                return
+            timeout_log("HTTP: closed a connection whose %s took over %g s", what, seconds)
+            self.transport.close()
+
+    return GuardedH11Protocol
+
+
+def _quiet_loop_errors(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+    """The event loop's error handler: accept failures (EMFILE...) as rate-limited lines."""
+    message = str(context.get("message", "event loop error"))
+    error = context.get("exception")
+    if "accept" in message or isinstance(error, OSError):
+        _LOOP_LOG("HTTP: %s: %s", message, error)
+        return
+    loop.default_exception_handler(context)
+
+
+_LOOP_LOG = _RateLimitedLog()
+
+
 class HttpServer:
     """uvicorn in a background thread; `start()` returns the bound port (port 0 picks one).
 
-    With `tls_cert` and `tls_key` (PEM files) it serves HTTPS.
+    With `tls_cert` and `tls_key` (PEM files) it serves HTTPS. Connections are bounded in
+    number and in the time a request head and body may take (`guarded_protocol`), and accept
+    errors (out of file descriptors) are logged as rate-limited lines, not tracebacks.
     """
 
     def __init__(
@@ -701,6 +925,9 @@ class HttpServer:
         grace_s: int = 2,
         tls_cert: str | None = None,
         tls_key: str | None = None,
+        header_timeout_s: float = 10.0,
+        body_timeout_s: float = 30.0,
+        max_connections: int = 512,
     ):
         self.host = host
         self.scheme = "http" if read_tls_files(tls_cert, tls_key) is None else "https"
@@ -712,6 +939,8 @@ class HttpServer:
             timeout_graceful_shutdown=grace_s,
             ssl_certfile=tls_cert,
             ssl_keyfile=tls_key,
+            http=guarded_protocol(header_timeout_s, body_timeout_s, max_connections),
+            backlog=min(2048, max_connections),
         )
         self.server = uvicorn.Server(config)
         self._thread: threading.Thread | None = None
@@ -734,7 +963,9 @@ class HttpServer:
 
     def _run(self) -> None:
         try:
-            self.server.run()
+            with asyncio.Runner() as runner:
+                runner.get_loop().set_exception_handler(_quiet_loop_errors)
+                runner.run(self.server.serve())
         except SystemExit:  # uvicorn exits when it cannot bind; start() reports it
             pass
 

@@ -9,11 +9,13 @@ is optional (`tadpole.server.auth`); health and reflection stay open.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
 from collections.abc import Callable
 from concurrent import futures
+from pathlib import Path
 from typing import Protocol
 
 import grpc
@@ -27,7 +29,9 @@ from tadpole.server.auth import TokenInterceptor, server_credentials
 from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import InvalidRequest, parse_score_request
 from tadpole.server.scorer import FrameTerms, ScoreJob, Scorer
+from tadpole.server.transport import Admission, SafeParseInterceptor
 from tadpole.server.video_service import (
+    SCORE_VIDEO_METHOD,
     VIDEO_SERVICE_NAME,
     VideoCore,
     add_video_service,
@@ -47,6 +51,9 @@ class RequestMetrics(Protocol):
 
 SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
 
+STOP_BOUND_S = 2.0
+"""How long `RewardServer.stop` waits past its grace period for grpcio to confirm."""
+
 NO_DEADLINE_S = 1e8
 """gRPC reports a call without a deadline as ~infinite time left; beyond this means none."""
 
@@ -62,6 +69,41 @@ def build_scorer(config: ServeConfig) -> Scorer:
     return DiffusionScorer(config.model, device=config.device, dtype=config.dtype)
 
 
+def public_model_id(model: str) -> str:
+    """What GetInfo and /v1/info show of a model: a Hub id as is, a local folder by its name.
+
+    A host's absolute paths stay private (they tell a caller about the server's filesystem).
+    """
+    path = Path(model)
+    if path.is_absolute() or model.startswith((".", "~")) or path.exists():
+        return path.name or model
+    return model
+
+
+def server_admission(config: ServeConfig) -> Admission:
+    """The call and byte bounds a config sets (threads - reserve_threads scoring calls)."""
+    return Admission(
+        max_calls=max(1, config.threads - config.reserve_threads),
+        max_bytes=max(config.max_message_bytes, int(config.max_inflight_mb * 1024 * 1024)),
+    )
+
+
+def join_terms(parts: list[FrameTerms]) -> FrameTerms:
+    """The terms of a job's parts, concatenated in order."""
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in parts])
+
+    negative = None if parts[0].rec_negative is None else cat("rec_negative")
+    return FrameTerms(
+        reward=cat("reward"),
+        align=cat("align"),
+        rec=cat("rec"),
+        timesteps=cat("timesteps"),
+        rec_negative=negative,
+    )
+
+
 class ScoringCore:
     """The scorer behind the batcher: what every protocol shell submits to."""
 
@@ -71,6 +113,7 @@ class ScoringCore:
         config: ServeConfig,
         *,
         on_batch: Callable[[int, int, float], None] | None = None,
+        admission: Admission | None = None,
     ):
         self.scorer = scorer
         self.config = config
@@ -84,19 +127,44 @@ class ScoringCore:
             name="tadpole-batcher",
             on_batch=on_batch,
         )
+        self.admission = admission or server_admission(config)
+        """Calls and request bytes in flight, shared by every protocol shell."""
 
     def parse(self, **values) -> ScoreJob:
         """Validate plain request values against this server's limits and defaults."""
-        return parse_score_request(
+        job = parse_score_request(
             **values,
             limits=self.config.limits,
             defaults=self.config.defaults,
             num_train_timesteps=self.scorer.info.num_train_timesteps,
         )
+        if job.noise_samples > self.config.max_batch:
+            raise InvalidRequest(
+                f"noise_samples {job.noise_samples} is more than this server's max_batch of "
+                f"{self.config.max_batch} draws per model call"
+            )
+        return job
 
     def submit(self, job: ScoreJob, deadline: float | None) -> futures.Future[FrameTerms]:
-        """Queue a job; raises QueueFull."""
-        return self.batcher.submit(job, size=job.n * job.noise_samples, deadline=deadline)
+        """Queue a job, cut into model calls of at most max_batch draws; raises QueueFull.
+
+        The parts of a large job are queued one after another, so other requests are computed
+        between them (`DynamicBatcher.submit_parts`).
+        """
+        per_part = max(1, self.config.max_batch // job.noise_samples)  # frames per model call
+        parts = [
+            dataclasses.replace(
+                job,
+                frames=job.frames[i : i + per_part],
+                seeds=job.seeds[i : i + per_part],
+                timestep_seeds=(
+                    None if job.timestep_seeds is None else job.timestep_seeds[i : i + per_part]
+                ),
+            )
+            for i in range(0, job.n, per_part)
+        ]
+        sizes = [p.n * p.noise_samples for p in parts]
+        return self.batcher.submit_parts(parts, sizes, join_terms, deadline=deadline)
 
     def warmup(self) -> None:
         """Score one dummy frame so the first real request pays no start-up cost."""
@@ -108,7 +176,7 @@ class ScoringCore:
         return reward_pb2.Info(
             version=tadpole.__version__,
             scorer=s.kind,
-            model=s.model,
+            model=public_model_id(s.model),
             dtype=s.dtype,
             device=s.device,
             resolution=s.resolution,
@@ -132,16 +200,22 @@ class ScoringCore:
             ),
         )
 
-    def close(self) -> None:
-        self.batcher.close()
+    def close(self, timeout: float | None = 5.0) -> None:
+        self.batcher.close(timeout)
 
 
 class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
     """gRPC shell: decode, validate, submit, encode."""
 
-    def __init__(self, ready: Callable[[], ScoringCore | None], metrics: RequestMetrics | None):
+    def __init__(
+        self,
+        ready: Callable[[], ScoringCore | None],
+        metrics: RequestMetrics | None,
+        admission: Admission,
+    ):
         self._ready = ready
         self._metrics = metrics
+        self._admission = admission
 
     def _core(self, context: grpc.ServicerContext) -> ScoringCore:
         core = self._ready()
@@ -152,11 +226,23 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
 
     def Score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
         started = time.perf_counter()
+        admission, nbytes = self._admission, len(request.frames)
+        refused = admission.try_call()
+        if refused is None:
+            refused = admission.try_bytes(nbytes)
+            if refused is not None:
+                admission.end_call()
+        if refused is not None:
+            self._observe(grpc.StatusCode.RESOURCE_EXHAUSTED, started, 0)
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry with backoff")
         try:
             response = self._score(request, context)
         except BaseException:
             self._observe(context.code() or grpc.StatusCode.UNKNOWN, started, 0)
             raise
+        finally:
+            admission.release_bytes(nbytes)
+            admission.end_call()
         self._observe(grpc.StatusCode.OK, started, len(response.rewards))
         return response
 
@@ -182,6 +268,7 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
                 noise_samples=request.noise_samples,
                 variant=request.variant,
                 negative_prompt=request.negative_prompt,
+                timestep_seeds=list(request.timestep_seeds),
             )
         except InvalidRequest as e:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
@@ -242,16 +329,28 @@ class RewardServer:
             ("grpc.max_send_message_length", config.max_message_bytes),
             ("grpc.so_reuseport", 0),
         ]
+        if not 0 <= config.reserve_threads < config.threads:
+            raise ValueError(
+                f"reserve_threads must be in [0, threads={config.threads}), "
+                f"got {config.reserve_threads}"
+            )
+        self.admission = server_admission(config)
+        self._executor = futures.ThreadPoolExecutor(
+            config.threads, thread_name_prefix="tadpole-rpc"
+        )
+        # One call per thread at most: a call past that is refused at once (RESOURCE_EXHAUSTED)
+        # instead of waiting in the executor's queue until its deadline.
         self.grpc = grpc.server(
-            futures.ThreadPoolExecutor(config.threads, thread_name_prefix="tadpole-rpc"),
+            self._executor,
             options=opts,
             interceptors=self._interceptors(),
+            maximum_concurrent_rpcs=config.threads,
         )
         reward_pb2_grpc.add_RewardServiceServicer_to_server(
-            RewardServicer(lambda: self.core, metrics), self.grpc
+            RewardServicer(lambda: self.core, metrics, self.admission), self.grpc
         )
         self.video_core: VideoCore | None = None
-        add_video_service(self.grpc, lambda: self.video_core)
+        add_video_service(self.grpc, lambda: self.video_core, admission=self.admission)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
         self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
         self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -265,18 +364,21 @@ class RewardServer:
         self.port = 0
 
     def _interceptors(self) -> list[grpc.ServerInterceptor]:
-        """The token check on RewardService when a token is set (health, reflection: open)."""
+        """Safe parsing and bounded details on every method; the token check on the scoring
+        services when a token is set (health, reflection: open)."""
+        safe = SafeParseInterceptor(frozenset({SCORE_VIDEO_METHOD}))
         if self.config.token is None:
-            return []
+            return [safe]
 
         def rejected(method: str) -> None:
             if self.metrics is not None and method.endswith("/Score"):
                 self.metrics.observe_request("grpc", "UNAUTHENTICATED", 0.0, 0)
 
         return [
+            safe,
             TokenInterceptor(
                 self.config.token, {SERVICE_NAME, VIDEO_SERVICE_NAME}, on_reject=rejected
-            )
+            ),
         ]
 
     def _set_health(self, status) -> None:
@@ -286,12 +388,18 @@ class RewardServer:
     def start(self) -> int:
         """Listen, then load the scorer in the background. Returns the bound port."""
         address = f"{self.config.host}:{self.config.port}"
-        if self._credentials is None:
-            self.port = self.grpc.add_insecure_port(address)
-        else:
-            self.port = self.grpc.add_secure_port(address, self._credentials)
+        try:
+            if self._credentials is None:
+                self.port = self.grpc.add_insecure_port(address)
+            else:
+                self.port = self.grpc.add_secure_port(address, self._credentials)
+        except RuntimeError:  # grpcio: "Failed to bind to address ..."
+            self.port = 0
         if self.port == 0:
-            raise OSError(f"could not listen on {address}")
+            raise OSError(
+                f"cannot listen on {address}: port {self.config.port} is in use or the "
+                "address is not this machine's"
+            )
         self.grpc.start()
         threading.Thread(target=self._load, name="tadpole-load", daemon=True).start()
         return self.port
@@ -299,7 +407,9 @@ class RewardServer:
     def _load(self) -> None:
         try:
             on_batch = None if self.metrics is None else self.metrics.observe_batch
-            core = ScoringCore(self._factory(), self.config, on_batch=on_batch)
+            core = ScoringCore(
+                self._factory(), self.config, on_batch=on_batch, admission=self.admission
+            )
             if self.config.warmup:
                 core.warmup()
             self.core = core
@@ -326,11 +436,21 @@ class RewardServer:
         assert self.core is not None
         return self.core
 
-    def stop(self, grace: float | None = 1.0) -> None:
-        """Stop serving: NOT_SERVING, finish in-flight RPCs within `grace`, close the batcher."""
+    def stop(self, grace: float | None = 1.0, *, bound_s: float = STOP_BOUND_S) -> bool:
+        """Stop serving: NOT_SERVING, let in-flight RPCs finish within `grace`, close the batchers.
+
+        Returns within grace + bound_s whatever clients did: True if grpcio confirmed the stop,
+        False if it did not (grpcio's stop can hang after some broken streams; a process that
+        gets False should exit with os._exit, as `tadpole serve` does).
+        """
         self.health.enter_graceful_shutdown()
-        self.grpc.stop(grace).wait()
-        if self.core is not None:
-            self.core.close()
+        stopped = self.grpc.stop(grace)
         if self.video_core is not None:
-            self.video_core.close_all()
+            self.video_core.close_all()  # fails what streams wait on, so their handlers return
+        clean = stopped.wait((grace or 0.0) + bound_s)
+        if not clean:
+            log.warning("the gRPC server did not confirm its stop within %.1f s", bound_s)
+        if self.core is not None:
+            self.core.close(timeout=bound_s)
+        self._executor.shutdown(wait=False, cancel_futures=True)
+        return clean

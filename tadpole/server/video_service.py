@@ -37,7 +37,8 @@ from tadpole.common.serve_config import VideoServeConfig
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
 from tadpole.server.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
 from tadpole.server.requests import MAX_WEIGHT, InvalidRequest, Limits
-from tadpole.server.scorer import FrameTerms, ScorerInfo
+from tadpole.server.scorer import FrameTerms, ScoreJob, ScorerInfo
+from tadpole.server.transport import Admission, is_unparseable, unparseable_reason
 from tadpole.server.video import (
     ClipScore,
     EncodeJob,
@@ -227,7 +228,7 @@ class _BatchedScorer:
         self.core.stats.add("frames_encoded", sum(len(j.seeds) for j in jobs))
         return out
 
-    def score_windows(self, jobs: Sequence[WindowJob]) -> list[FrameTerms]:
+    def score(self, jobs: Sequence[ScoreJob]) -> list[FrameTerms]:
         pending = [self.core.windows.submit(j, size=j.n, deadline=self.deadline) for j in jobs]
         out = [self._wait(f) for f in pending]
         self.core.stats.add("windows_scored", len(jobs))
@@ -244,6 +245,8 @@ class VideoCore:
         self.max_window = min(config.video_max_window, scorer.max_window)
         self.sessions = SessionStore(config.video_max_sessions, config.video_idle_timeout_s)
         self.stats = VideoStats()
+        self.closing = threading.Event()
+        """Set by close_all: open streams end (UNAVAILABLE) instead of waiting for clients."""
         delay = config.video_max_delay_ms / 1000.0
         queue_size = 4 * config.video_max_sessions + 64  # a session waits on one job at a time
         self.encoder: DynamicBatcher[EncodeJob, torch.Tensor] = DynamicBatcher(
@@ -253,8 +256,8 @@ class VideoCore:
             max_queue=queue_size,
             name="tadpole-video-vae",
         )
-        self.windows: DynamicBatcher[WindowJob, FrameTerms] = DynamicBatcher(
-            scorer.score_windows,
+        self.windows: DynamicBatcher[ScoreJob, FrameTerms] = DynamicBatcher(
+            scorer.score,
             max_batch=config.video_max_batch_frames,
             max_delay_s=delay,
             max_queue=queue_size,
@@ -379,7 +382,7 @@ class VideoCore:
             job = WindowJob(
                 latents, p.prompt, window_seed(p.seed, w.stop), p.noise_range, p.w_align, p.w_rec
             )
-            terms = scorer.score_windows([job])[0]
+            terms = scorer.score([job])[0]
             session.agg.add_terms(w, terms.align, terms.rec)
 
     def score_clip(
@@ -404,9 +407,10 @@ class VideoCore:
         """Encode two dummy frames and score them as one window, so first calls pay no start-up."""
         frames = np.zeros((2, 64, 64, 3), np.uint8)
         latents = self.scorer.encode([EncodeJob(frames, np.zeros(2, np.uint64))])[0]
-        self.scorer.score_windows([WindowJob(latents, "warm-up", 0)])
+        self.scorer.score([WindowJob(latents, "warm-up", 0)])
 
     def close_all(self) -> None:
+        self.closing.set()
         self.encoder.close()
         self.windows.close()
 
@@ -421,7 +425,11 @@ def _weight(name: str, value: float | None, default: float) -> float:
 
 # -- the gRPC shell ----------------------------------------------------------------------------
 
-_IDLE, _CLOSED, _GONE = object(), object(), object()
+_IDLE, _CLOSED, _GONE, _STOPPING = object(), object(), object(), object()
+_STOP_POLL_S = 0.2
+
+SCORE_VIDEO_METHOD = "/tadpole.v1.VideoRewardService/ScoreVideo"
+"""Its servicer handles unparseable messages itself (`tadpole.server.transport`)."""
 
 
 class _Inbox:
@@ -457,12 +465,21 @@ class _Inbox:
         except Exception:  # grpc.RpcError when the client cancels or the stream breaks
             self._put(_GONE)
 
-    def get(self, timeout: float):
-        """The next request, or _CLOSED, _GONE, or _IDLE after `timeout` seconds."""
-        try:
-            return self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return _IDLE
+    def get(self, timeout: float, stop: threading.Event | None = None):
+        """The next request, or _CLOSED, _GONE, or _IDLE after `timeout` seconds.
+
+        With `stop`, it gives _STOPPING soon (within _STOP_POLL_S) after `stop` is set.
+        """
+        until = time.monotonic() + timeout
+        while True:
+            left = until - time.monotonic()
+            if left <= 0:
+                return _IDLE
+            try:
+                return self._queue.get(timeout=left if stop is None else min(left, _STOP_POLL_S))
+            except queue.Empty:
+                if stop is not None and stop.is_set():
+                    return _STOPPING
 
     def stop(self) -> None:
         self._stopped.set()
@@ -491,8 +508,30 @@ def _steps(finals: list[tuple[int, float]]) -> dict:
 class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
     """gRPC shell: decode, validate, drive the session, encode."""
 
-    def __init__(self, ready: Callable[[], VideoCore | None]):
+    def __init__(self, ready: Callable[[], VideoCore | None], admission: Admission | None = None):
         self._ready = ready
+        self._admission = admission
+        self._streams = 0
+        self._lock = threading.Lock()
+
+    def _take_stream(self, core: VideoCore) -> str | None:
+        """Count a stream from its first byte: None if it may go on, else why not."""
+        limit = core.config.video_max_sessions
+        with self._lock:
+            if self._streams >= limit:
+                return f"{self._streams} video streams are open; the limit is {limit}"
+            if self._admission is not None:
+                refused = self._admission.try_call()
+                if refused is not None:
+                    return refused
+            self._streams += 1
+            return None
+
+    def _end_stream(self) -> None:
+        with self._lock:
+            self._streams -= 1
+            if self._admission is not None:
+                self._admission.end_call()
 
     def _core(self, context: grpc.ServicerContext) -> VideoCore:
         core = self._ready()
@@ -503,17 +542,40 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
 
     def ScoreVideo(self, request_iterator, context: grpc.ServicerContext):
         core = self._core(context)
+        refused = self._take_stream(core)
+        if refused is not None:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry later")
+        try:
+            yield from self._stream(core, request_iterator, context)
+        finally:
+            self._end_stream()
+
+    def _stream(self, core: VideoCore, request_iterator, context: grpc.ServicerContext):
         idle_s = core.config.video_idle_timeout_s
+        start_s = core.config.video_start_timeout_s
         inbox = _Inbox(request_iterator)
         session: VideoSession | None = None
+
+        def next_message(timeout: float):
+            message = inbox.get(timeout, core.closing)
+            if message is _STOPPING:
+                context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
+            if is_unparseable(message):
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, unparseable_reason(message))
+            return message
+
         try:
-            first = inbox.get(idle_s)
+            first = next_message(start_s)
             if first is _IDLE:
                 context.abort(
-                    grpc.StatusCode.DEADLINE_EXCEEDED, f"no start message in {idle_s:g} s"
+                    grpc.StatusCode.DEADLINE_EXCEEDED, f"no start message in {start_s:g} s"
                 )
-            if first is _GONE or first is _CLOSED:
+            if first is _GONE:
                 return
+            if first is _CLOSED:
+                context.abort(
+                    grpc.StatusCode.INVALID_ARGUMENT, "the stream closed without a start message"
+                )
             if first.WhichOneof("message") != "start":
                 context.abort(
                     grpc.StatusCode.INVALID_ARGUMENT, "the first message must be a start message"
@@ -521,7 +583,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
             session = self._open(core, first.start, context)
             yield video_pb2.VideoResponse(started=_started(session.params))
             while True:
-                message = inbox.get(idle_s)
+                message = next_message(idle_s)
                 if message is _GONE:
                     return  # the client went away; finally frees the session
                 if message is _IDLE or message is _CLOSED:
@@ -602,6 +664,23 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
 
     def ScoreClip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
         core = self._core(context)
+        admission, nbytes = self._admission, len(request.frames)
+        if admission is None:
+            return self._clip(core, request, context)
+        refused = admission.try_call()
+        if refused is None:
+            refused = admission.try_bytes(nbytes)
+            if refused is not None:
+                admission.end_call()
+        if refused is not None:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry with backoff")
+        try:
+            return self._clip(core, request, context)
+        finally:
+            admission.release_bytes(nbytes)
+            admission.end_call()
+
+    def _clip(self, core: VideoCore, request, context: grpc.ServicerContext):
         try:
             frames = decode_frames(
                 request.frames,
@@ -641,10 +720,18 @@ def _started(p: SessionParams) -> video_pb2.VideoStarted:
     )
 
 
-def add_video_service(grpc_server: grpc.Server, ready: Callable[[], VideoCore | None]) -> None:
+def add_video_service(
+    grpc_server: grpc.Server,
+    ready: Callable[[], VideoCore | None],
+    *,
+    admission: Admission | None = None,
+) -> None:
     """Attach the video servicer to a grpc.server; `ready()` is None while the model loads.
 
-    Each open stream holds one of the server's worker threads for its lifetime: give the
-    server at least video_max_sessions threads more than its unary load needs.
+    Each open stream holds one of the server's worker threads for its lifetime. It counts
+    against video_max_sessions from its first byte, and, with `admission`, against the
+    server's scoring calls, so that the reserve of threads stays free for health and GetInfo.
     """
-    video_pb2_grpc.add_VideoRewardServiceServicer_to_server(VideoRewardServicer(ready), grpc_server)
+    video_pb2_grpc.add_VideoRewardServiceServicer_to_server(
+        VideoRewardServicer(ready, admission), grpc_server
+    )
