@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
+RewardVariant = Literal["paper", "rec", "contrastive"]
+VARIANTS: tuple[RewardVariant, ...] = ("paper", "rec", "contrastive")
+"""Every reward variant; the first is the default."""
+DEFAULT_VARIANT: RewardVariant = "paper"
+
 W_ALIGN = 2000.0
 """Default weight of the alignment term (paper: w1)."""
 W_REC = 200.0

@@ -29,15 +29,14 @@ from typing import Literal
 
 import torch
 
-# The default weights live in tadpole.common (no torch there); re-exported here.
+# The defaults and variant names live in tadpole.common (no torch there); re-exported here.
+from tadpole.common.defaults import DEFAULT_VARIANT as DEFAULT_VARIANT
+from tadpole.common.defaults import VARIANTS as VARIANTS
 from tadpole.common.defaults import W_ALIGN as W_ALIGN
 from tadpole.common.defaults import W_REC as W_REC
+from tadpole.common.defaults import RewardVariant as RewardVariant
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
-RewardVariant = Literal["paper", "rec", "contrastive"]
-VARIANTS: tuple[RewardVariant, ...] = ("paper", "rec", "contrastive")
-"""Every reward variant; the first is the default."""
-DEFAULT_VARIANT: RewardVariant = "paper"
 
 
 def _acc_dtype(*xs: torch.Tensor) -> torch.dtype:
