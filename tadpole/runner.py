@@ -316,6 +316,25 @@ def tdmpc_config(config: RunConfig, preset: str) -> Any:
     return LearnConfig(task=config.task, preset=preset or None, set=list(config.set)).tdmpc()
 
 
+def actor_episode_steps(c: RunConfig) -> int | None:
+    """Agent steps per episode as this run's actors take them (their action repeat and
+    --max-steps), so the learner says the same; None where only a built env knows."""
+    import math
+
+    from tadpole.actor.envs import task_spec
+    from tadpole.common.tasks import task_sizes
+
+    sizes, spec = task_sizes(c.task), task_spec(c.task)
+    repeat = c.action_repeat or default_action_repeat(c.task)
+    steps = None
+    if sizes is not None:  # sizes.episode_steps is at the task's own action repeat
+        control = sizes.episode_steps * spec.action_repeat  # simulator steps per episode
+        steps = math.ceil(control / repeat) if repeat else sizes.episode_steps
+    if c.episode_steps:
+        steps = min(steps, c.episode_steps) if steps else c.episode_steps
+    return steps
+
+
 def default_action_repeat(task: str) -> int | None:
     """TD-MPC's cartpole setting is 8; other tasks keep their own (None)."""
     return 8 if task.startswith("cartpole-") else None
@@ -445,6 +464,7 @@ class Run:
         self.learner: Child | None = None
         self.actors: list[Child] = []
         self._steps = 0
+        self.learner_info: Any = None  # the last LearnerInfo (learner_steps polls it)
         self._learner_channel: Any = None
         self._learner_stub: Any = None
         auto = budget_for(self.cfg.reward_replicas, self.cfg.actors * self.cfg.envs_per_actor)
@@ -481,6 +501,9 @@ class Run:
                    "--threads", str(self.threads.learner))  # fmt: skip
         if self.plan.preset:
             argv += ["--preset", self.plan.preset]
+        episode = actor_episode_steps(c)
+        if episode:
+            argv += ["--episode-steps", str(episode)]
         # The run's length is the learner's train_steps too: one number, no updates past it.
         argv += ["--set", *c.set, f"train_steps={c.steps}"]
         if self.plan.prompt:
@@ -602,6 +625,7 @@ class Run:
         try:
             info = self._learner_stub.GetInfo(learner_pb2.LearnerInfoRequest(), timeout=5.0)
             self._steps = int(info.env_steps)
+            self.learner_info = info  # the progress line reads the actors' steps from it
         except grpc.RpcError:
             pass
         return self._steps
@@ -746,7 +770,10 @@ def plot(run_dir: Path) -> Path | None:
 class _Progress:
     """A live bar on a terminal; in a log file, one plain line every 15 s.
 
-    Rates are over the last 30 s. Each env step scores one frame per camera view.
+    Steps are the actors' env steps as they take them (the learner counts their Act calls),
+    not the steps of episodes received, so the bar moves within an episode. Rates are over the
+    last 30 s. Each env step scores one frame per camera view. The line says what the learner
+    is doing: random seeding, catching up on updates, or training as the steps come.
     """
 
     def __init__(self, run: Run, total: int, start_steps: int):
@@ -763,6 +790,11 @@ class _Progress:
 
     def update(self, steps: int) -> None:
         now = time.monotonic()
+        info = getattr(self.run, "learner_info", None)
+        learner = ""
+        if info is not None:
+            steps = max(steps, int(info.acted_steps))  # actors' steps, received or not
+            learner = " | " + _learner_doing(info)
         self.samples = [(t, n) for t, n in self.samples if now - t < 30.0] + [(now, steps)]
         (t0, s0), (t1, s1) = self.samples[0], self.samples[-1]
         rate = (s1 - s0) / max(t1 - t0, 1e-6)
@@ -770,8 +802,8 @@ class _Progress:
         rows = [r for r in read_metrics(self.run.run_dir) if r["kind"] == "train"]
         text, gt = _mean(rows, "text_return"), _mean(rows, "gt_return")
         status = (
-            f"episodes {len(rows)} | env steps/s {rate:.0f} | frames scored/s {rate * views:.0f} | "
-            f"text reward {text:.2f} | gt return {gt:.1f}"
+            f"episodes {len(rows)} | env steps/s {rate:.1f} | frames scored/s {rate * views:.1f} | "
+            f"text reward {text:.2f} | gt return {gt:.1f}{learner}"
         )
         if self.bar is not None:
             self.bar.set_postfix_str(status, refresh=False)
@@ -784,6 +816,17 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def _learner_doing(info: Any) -> str:
+    """`seeding 600/1000` | `catch-up updates 618/1000` | `updates 1200`, from LearnerInfo."""
+    acted, seed = int(info.acted_steps), int(info.seed_steps)
+    updates, target = int(info.updates), int(info.updates_target)
+    if acted < seed:
+        return f"random seeding {acted}/{seed}"
+    if target - updates > 50:  # behind: the catch-up burst after seeding, or a slow learner
+        return f"catch-up updates {updates}/{target}"
+    return f"updates {updates}"
 
 
 def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
@@ -805,6 +848,14 @@ def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
     if plan.preset == "cpu-small":
         print(
             "tadpole run: TD-MPC preset cpu-small (a small CPU preset, not the paper's)", flush=True
+        )
+    seed_steps = int(tdmpc_config(cfg, plan.preset).seed_steps)
+    if total <= seed_steps:
+        print(
+            f"tadpole run: note: {total} env steps end within random seeding ({seed_steps} "
+            f"steps of random actions): nothing is trained; to learn, give --steps above "
+            f"{seed_steps} or lower it with --set seed_steps=N",
+            flush=True,
         )
     run = run if run is not None else Run(plan, run_dir)
     if isinstance(run, Run):

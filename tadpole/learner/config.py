@@ -334,6 +334,13 @@ class LearnConfig:
         },
     )
     max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
+    episode_steps: int | None = field(
+        default=None,
+        metadata={
+            "help": "agent steps per episode as the actors run them (their action repeat and "
+            "--max-steps), for the log and replay sizing; unset: the task's default"
+        },
+    )
     token: str | None = field(
         default=None,
         metadata={

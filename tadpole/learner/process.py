@@ -157,7 +157,7 @@ class Learner:
         sizes = task_sizes(config.task)  # the task table: no env (no MuJoCo) needed
         if sizes is not None:
             self.obs_dim, self.action_dim = sizes.obs_dim, sizes.action_dim
-            self.episode_steps = sizes.episode_steps
+            self.episode_steps = config.episode_steps or sizes.episode_steps
             self.prompt = config.prompt or ""  # "": each actor uses the task's default prompt
         else:  # a suite task outside the table: only a built env knows its sizes
             from tadpole.actor.envs import make_env
@@ -165,7 +165,7 @@ class Learner:
             env = make_env(config.task)
             self.obs_dim = int(env.observation_space.shape[0])
             self.action_dim = int(env.action_space.shape[0])
-            self.episode_steps = int(env.max_episode_steps)
+            self.episode_steps = config.episode_steps or int(env.max_episode_steps)
             self.prompt = config.prompt or env.default_prompt
             env.close()
         self.cfg = config.tdmpc()
@@ -193,6 +193,7 @@ class Learner:
         self._rng = np.random.default_rng(config.seed + 7919)
         self._plans: dict[tuple[str, int], torch.Tensor] = {}
         self.env_steps = 0
+        self.acted_steps = 0  # training Act rows served: the actors' env steps as they step
         self.updates = 0
         self.train_episodes = 0
         self.log_records = 0
@@ -243,6 +244,7 @@ class Learner:
                     f"holds {self.log_records}: the episode log is not this checkpoint's"
                 )
             self._load_checkpoint(ckpt, meta)
+        self.acted_steps = self.env_steps  # the actors' steps count on from what the log holds
         if self.log_records:
             log.info(
                 "resumed %s: %d episodes, %d env steps, %d updates",
@@ -325,7 +327,8 @@ class Learner:
             if not self.log.append(ep):
                 return True, False
             self._ingest(ep)
-            self._rate.add(ep.steps if not ep.eval else 0)
+            if not self.acted_steps:  # actors that plan locally: count steps as they arrive
+                self._rate.add(ep.steps if not ep.eval else 0)
             if ep.eval:
                 self.evaluations.add(ep, self.env_steps, self.updates)
                 request_eval = False
@@ -345,6 +348,9 @@ class Learner:
         seeding = self.env_steps < self.cfg.seed_steps  # no lock: acting never waits on training
         groups: dict[bool, list[int]] = {}
         for i, item in enumerate(items):
+            if not item.eval:  # each row is one env step an actor is taking now
+                self.acted_steps += item.states.shape[0]
+                self._rate.add(item.states.shape[0])
             if seeding and not item.eval:
                 n = item.states.shape[0]
                 actions = self._rng.uniform(-1, 1, (n, self.action_dim)).astype(np.float32)
@@ -458,15 +464,19 @@ class Learner:
 
 
 class _Rate:
-    """Env steps/s and updates/s over the last minute."""
+    """Env steps/s over the last minute (steps counted when the actors take them) and
+    updates/s over the last 10 s."""
 
     def __init__(self, window_s: float = 60.0):
         self.window_s = window_s
+        self.start = time.monotonic()
+        self._lock = threading.Lock()  # Act's batcher thread adds, the metrics writer reads
         self._steps: list[tuple[float, int]] = []
         self._updates: list[float] = []
 
     def add(self, steps: int) -> None:
-        self._steps.append((time.monotonic(), steps))
+        with self._lock:
+            self._steps.append((time.monotonic(), steps))
 
     def update(self) -> None:
         self._updates.append(time.monotonic())
@@ -474,12 +484,13 @@ class _Rate:
             del self._updates[:2048]
 
     def steps_per_s(self) -> float:
+        """Steps in the window over the window's length (shorter only while the learner is
+        younger than the window; never under a second)."""
         now = time.monotonic()
-        self._steps = [(t, n) for t, n in self._steps if now - t < self.window_s]
-        if len(self._steps) < 2:
-            return 0.0
-        span = now - self._steps[0][0]
-        return sum(n for _, n in self._steps[1:]) / max(span, 1e-6)
+        with self._lock:
+            self._steps = [(t, n) for t, n in self._steps if now - t < self.window_s]
+            steps = sum(n for _, n in self._steps)
+        return steps / max(min(self.window_s, now - self.start), 1.0)
 
     def updates_per_s(self) -> float:
         now = time.monotonic()
@@ -740,6 +751,9 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             episode_steps=lr.episode_steps,
             max_act_batch=self.config.max_act_batch,
             max_message_bytes=int(self.config.max_message_mb * 2**20),
+            acted_steps=max(lr.acted_steps, lr.env_steps),
+            updates=lr.updates,
+            updates_target=lr.updates + max(lr.updates_due(), 0),
         )
 
 
