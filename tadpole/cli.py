@@ -16,11 +16,18 @@ def _serve(args: argparse.Namespace) -> int:
     import dataclasses
     import os
 
-    from tadpole.server.auth import TOKEN_ENV, validate_token
+    from tadpole.common.auth import ALLOW_NO_TOKEN_ENV, TOKEN_ENV, validate_token
     from tadpole.server.models import ModelNotFoundError, offline
     from tadpole.server.service import RewardServer, ServeConfig
 
     offline()
+    from tadpole.common.threads import configure_torch
+
+    try:  # before any model loads: torch's pools are sized once
+        intra, interop, threads_from = configure_torch()
+    except ValueError as e:
+        print(f"tadpole serve: {e}", file=sys.stderr)
+        return 2
     config = from_args(ServeConfig, args)
     if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
         config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
@@ -29,6 +36,15 @@ def _serve(args: argparse.Namespace) -> int:
         from tadpole.server.http import Metrics
 
         metrics = Metrics()
+    allow_open = config.insecure_no_token or os.environ.get(ALLOW_NO_TOKEN_ENV, "") == "1"
+    if config.token is None and not is_loopback(config.host) and not allow_open:
+        print(
+            f"tadpole serve: refusing to listen on {config.host} without a token: anyone who "
+            f"reaches the port could score. Set {TOKEN_ENV} (or --token), or opt out with "
+            f"--insecure-no-token / {ALLOW_NO_TOKEN_ENV}=1",
+            file=sys.stderr,
+        )
+        return 2
     try:
         if config.token is not None:
             validate_token(config.token)
@@ -36,11 +52,21 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"tadpole serve: {e}", file=sys.stderr)
         return 2
-    port = server.start()
+    try:
+        port = server.start()
+    except OSError as e:
+        print(f"tadpole serve: {e}", file=sys.stderr)
+        return 2
     what = config.model if config.scorer == "diffusion" else "mock"
     print(
         f"tadpole serve: listening on {config.host}:{port}; loading {config.scorer} "
         f"scorer ({what})",
+        flush=True,
+    )
+    where = {"cores": "all the cores this process may use", "OMP_NUM_THREADS": "OMP_NUM_THREADS"}
+    print(
+        f"tadpole serve: torch uses {intra} intra-op and {interop} inter-op thread(s) "
+        f"({where.get(threads_from, threads_from)}; set OMP_NUM_THREADS to change)",
         flush=True,
     )
     if config.token is not None or config.tls_cert is not None:
@@ -52,13 +78,21 @@ def _serve(args: argparse.Namespace) -> int:
         from tadpole.server.http import HttpServer, create_app
 
         http = HttpServer(
-            create_app(lambda: server.core, metrics=metrics, token=config.token),
+            create_app(lambda: server.core, metrics=metrics, token=config.token, config=config),
             config.host,
             config.http_port,
             tls_cert=config.tls_cert,
             tls_key=config.tls_key,
+            header_timeout_s=config.http_header_timeout_s,
+            body_timeout_s=config.http_body_timeout_s,
+            max_connections=config.http_max_connections,
         )
-        http_port = http.start()
+        try:
+            http_port = http.start()
+        except OSError as e:
+            print(f"tadpole serve: HTTP: {e}", file=sys.stderr)
+            server.stop(0)
+            return 2
         print(
             f"tadpole serve: HTTP on {http.scheme}://{config.host}:{http_port} (docs at /docs)",
             flush=True,
@@ -92,8 +126,25 @@ def _serve(args: argparse.Namespace) -> int:
     print("tadpole serve: shutting down", flush=True)
     if http is not None:
         http.stop()
-    server.stop(grace=2.0)
+    if not server.stop(grace=2.0):
+        # grpcio did not confirm its stop (it can hang after broken streams), and its threads
+        # would hold the interpreter's exit: leave now, within the grace period's bound.
+        print("tadpole serve: stopped (some streams were still open)", flush=True)
+        sys.stderr.flush()
+        os._exit(0)
     return 0
+
+
+def is_loopback(host: str) -> bool:
+    """Whether `host` names this machine's loopback only (0.0.0.0 and :: do not)."""
+    import ipaddress
+
+    if host.strip("[]").lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a host name other than localhost: it may resolve anywhere
+        return False
 
 
 class _BadImage(ValueError):
@@ -387,7 +438,32 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("rest", nargs=argparse.REMAINDER, help="benchmark options (see --help)")
     p.set_defaults(fn=_bench)
+
+    p = sub.add_parser(
+        "scale", help="change the number of actors of a running `tadpole run --ray` job"
+    )
+    p.add_argument("run_dir", help="the job's run folder")
+    p.add_argument("--actors", type=int, required=True, help="actors the job should run")
+    p.set_defaults(fn=_scale)
     return parser
+
+
+def _scale(args: argparse.Namespace) -> int:
+    """Write the target into the run folder; the job's driver applies it within seconds."""
+    import json
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "run.json").exists():
+        print(f"tadpole scale: {run_dir} is not a run folder (no run.json)", file=sys.stderr)
+        return 2
+    if args.actors < 0:
+        print("tadpole scale: --actors must be >= 0", file=sys.stderr)
+        return 2
+    tmp = run_dir / "scale.json.tmp"
+    tmp.write_text(json.dumps({"actors": args.actors}) + "\n")
+    tmp.replace(run_dir / "scale.json")
+    print(f"tadpole scale: asked {run_dir} for {args.actors} actors")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

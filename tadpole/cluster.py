@@ -33,10 +33,10 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -47,13 +47,17 @@ from typing import Any
 
 import ray
 
+from tadpole.common import lifeline
 from tadpole.runner import Plan, Run, RunFailed
 
 ROLES = ("reward", "learner", "actor")
 REWARD, LEARNER = "<tadpole:reward>", "<tadpole:learner>"
 """Whole-argument placeholders that a Process resolves through the Registry at each start."""
-PORT, PORT_FILE = "<tadpole:port>", "<tadpole:port-file>"
-"""Placeholders for a server's port (its previous one after a restart) and its port file."""
+HOST, PORT, PORT_FILE = "<tadpole:host>", "<tadpole:port>", "<tadpole:port-file>"
+"""Placeholders for a server's node address, its port (the previous one after a restart on the
+same node) and its port file."""
+REGISTRY = "registry"
+"""The Registry's actor name in the job's Ray namespace."""
 ACTOR_ID = "<tadpole:actor-id>"
 """Placeholder for an actor's id: NAME on the first start, NAME~k after the k-th restart."""
 MAX_RESTARTS = 3
@@ -157,20 +161,14 @@ class Registry:
         return dict(self.pids)
 
 
+def _get(ref: Any) -> Any:
+    """ray.get of one reference (its stubs type every result as a list)."""
+    return ray.get(ref)
+
+
 def _order(name: str) -> tuple[str, int]:
     base, _, num = name.rpartition("-")
     return (base, int(num)) if num.isdigit() else (name, -1)
-
-
-EXEC_HELPER = (
-    "import ctypes, os, signal, sys\n"
-    "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG\n"
-    "if os.getppid() != int(sys.argv[1]): sys.exit(1)  # the parent died before prctl\n"
-    "os.execv(sys.argv[2], sys.argv[2:])\n"
-)
-"""Runs in a fresh interpreter between fork and exec of the real child: the child gets SIGTERM
-when its Process dies (even by SIGKILL), and no Python of the (threaded) Ray worker runs
-after fork."""
 
 
 @ray.remote(num_cpus=0)
@@ -180,22 +178,23 @@ class Process:
     If the child exits unexpectedly, this actor exits too and Ray restarts it (max_restarts).
     """
 
-    def __init__(self, spec: Spec, registry: Any) -> None:
-        self.spec, self.registry = spec, registry
+    def __init__(self, spec: Spec) -> None:
+        self.spec = spec
+        self.registry = registry = ray.get_actor(REGISTRY)
         self.stopping = False
-        self.host = ray.util.get_node_ip_address()
-        self.start_no = ray.get(registry.started.remote(spec.name))
-        self.tmp = tempfile.mkdtemp(prefix=f"tadpole-{spec.name}-")
+        self.host: str = ray.util.get_node_ip_address()
+        self.start_no: int = _get(registry.started.remote(spec.name))
+        self.tmp: str = tempfile.mkdtemp(prefix=f"tadpole-{spec.name}-")
         argv = [self._resolve(a) for a in spec.argv]
         log_path = Path(spec.log)
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(log_path, "ab") as log:
             env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", **spec.env}
-            self.proc = subprocess.Popen(
-                [sys.executable, "-c", EXEC_HELPER, str(os.getpid()), *argv],
+            self.proc: subprocess.Popen[bytes] = subprocess.Popen(
+                lifeline.wrap(argv),  # SIGTERM when this worker dies, even by SIGKILL
                 stdout=log, stderr=subprocess.STDOUT, env=env, process_group=0,
             )  # fmt: skip
-        self.port = self._wait_port() if spec.server else 0
+        self.port: int = self._wait_port() if spec.server else 0
         if spec.server:
             ray.get(registry.register.remote(spec.name, self.host, self.port))
         ray.get(registry.report.remote(spec.name, self.where()))
@@ -205,10 +204,12 @@ class Process:
         if arg == REWARD:
             return ",".join(ray.get(self.registry.lookup.remote("reward-")))
         if arg == LEARNER:
-            found = ray.get(self.registry.lookup.remote("learner"))
+            found: list[str] = ray.get(self.registry.lookup.remote("learner"))
             return found[0] if found else "none"
+        if arg == HOST:
+            return self.host
         if arg == PORT:
-            previous = ray.get(self.registry.previous.remote(self.spec.name))
+            previous: tuple[str, int] | None = _get(self.registry.previous.remote(self.spec.name))
             return str(previous[1]) if previous and previous[0] == self.host else "0"
         if arg == PORT_FILE:
             return os.path.join(self.tmp, "port")
@@ -268,12 +269,6 @@ class Process:
 # --- the job -------------------------------------------------------------------------------
 
 
-def _replace_value(argv: list[str], flag: str, value: str) -> list[str]:
-    out = list(argv)
-    out[out.index(flag) + 1] = value
-    return out
-
-
 @dataclass
 class RayJob:
     """The processes of one run on a Ray cluster, started, watched and stopped by the driver."""
@@ -282,31 +277,35 @@ class RayJob:
     resources: dict[str, dict[str, float]]
     registry: Any = None
     handles: dict[str, Any] = field(default_factory=dict)
+    env: dict[str, str] = field(default_factory=dict)  # for every process (the token)
 
     def spec(self, name: str, argv: list[str], **kw: Any) -> Spec:
-        return Spec(name=name, argv=argv, log=str(self.run.run_dir / "logs" / f"{name}.log"), **kw)
+        log = str(self.run.run_dir / "logs" / f"{name}.log")
+        return Spec(name=name, argv=argv, log=log, env=self.env, **kw)
 
     def launch(self, role: str, spec: Spec, restarts: int = MAX_RESTARTS) -> Any:
         options = ray_options(self.resources[role])
         handle = Process.options(  # type: ignore[attr-defined]
             name=f"{spec.name}", max_restarts=restarts, max_task_retries=0, **options
-        ).remote(spec, self.registry)
+        ).remote(spec)
         self.handles[spec.name] = handle
         return handle
 
     def server_spec(self, name: str, argv: list[str]) -> Spec:
-        argv = _replace_value(_replace_value(argv, "--port", PORT), "--port-file", PORT_FILE)
+        # the last occurrence of a flag wins: listen on this node's address, on a port that
+        # survives restarts, and say which through a port file of the Process's own
+        argv = [*argv, "--host", HOST, "--port", PORT, "--port-file", PORT_FILE]
         return self.spec(name, argv, server=True)
 
     def actor_spec(self, i: int, extra: list[str] | None = None, name: str | None = None) -> Spec:
         run = self.run
         base = name or run.actor_id(i)
-        argv = _replace_value(run.actor_argv(i, REWARD, LEARNER), "--actor-id", ACTOR_ID)
-        return self.spec(base, argv + (extra or []), actor_id=base)
+        argv = [*run.actor_argv(i, REWARD, LEARNER), "--actor-id", ACTOR_ID, *(extra or [])]
+        return self.spec(base, argv, actor_id=base)
 
     def start(self, actors: int) -> None:
         run = self.run
-        self.registry = Registry.remote()  # type: ignore[attr-defined]
+        self.registry = Registry.options(name=REGISTRY).remote()  # type: ignore[attr-defined]
         servers = [
             self.launch("reward", self.server_spec(f"reward-{i}", run.server_argv(i)))
             for i in range(run.cfg.reward_replicas)
@@ -403,13 +402,6 @@ def scale_target(run_dir: Path) -> int | None:
         return None
 
 
-def write_scale_target(run_dir: Path, actors: int) -> None:
-    """Ask a running job for `actors` actors (it picks this up within a few seconds)."""
-    tmp = run_dir / "scale.json.tmp"
-    tmp.write_text(json.dumps({"actors": actors}) + "\n")
-    os.replace(tmp, run_dir / "scale.json")
-
-
 def connect(address: str) -> dict[str, float]:
     """Join the Ray cluster at `address` (or `auto`); its total resources."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -451,7 +443,9 @@ class RayRun(Run):
 
     def __init__(self, plan: Plan, run_dir: Path, resources: dict[str, dict[str, float]]):
         super().__init__(plan, run_dir)
-        self.job = RayJob(run=self, resources=resources)
+        # servers listen beyond loopback on a cluster: never without a token
+        token = os.environ.setdefault("TADPOLE_TOKEN", secrets.token_urlsafe(24))
+        self.job = RayJob(run=self, resources=resources, env={"TADPOLE_TOKEN": token})
         self.target = self.cfg.actors
         self.placement_path = run_dir / "placement.json"
 
