@@ -17,12 +17,13 @@ BENCHMARKS = {
     "learner": "tadpole.benchmarks.learner",
     "act-burst": "tadpole.benchmarks.act_burst",
     "job": "tadpole.benchmarks.job",
+    "ray": "tadpole.benchmarks.ray_overhead",
 }
 
 
 def run(name: str, argv: list[str]) -> int:
     """Run one benchmark (or `all` of the CPU ones) with its own argv."""
-    heavy = ("gpu-unet", "job")  # a GPU; a whole `tadpole run`
+    heavy = ("gpu-unet", "job", "ray")  # a GPU; a whole `tadpole run` (two for ray)
     names = [n for n in BENCHMARKS if n not in heavy] if name == "all" else [name]
     for n in names:
         if n not in BENCHMARKS:
