@@ -1,0 +1,108 @@
+"""Progress that tells the truth: the actors' steps as they take them, honest rates, and a
+line that says what the learner is doing."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import grpc
+import numpy as np
+import pytest
+
+from tadpole.learner import process
+from tadpole.learner.process import LearnConfig, LearnerServer
+from tadpole.protos import learner_pb2, learner_pb2_grpc
+from tadpole.runner import RunConfig, _learner_doing, actor_episode_steps
+
+SMALL = ["seed_steps=40", "batch_size=16", "num_samples=32", "num_elites=4", "iterations=2"]
+
+
+class Clock:
+    """A hand-moved time.monotonic (stands in for the clock only)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_two_episodes_arriving_together_do_not_make_a_huge_rate(monkeypatch):
+    """metrics.csv once read 13931 steps/s for a ~1.5 steps/s run: two episodes a few ms apart
+    were divided by those few ms."""
+    clock = Clock()
+    monkeypatch.setattr(process.time, "monotonic", clock)
+    rate = process._Rate(window_s=60.0)
+    clock.now += 170.0
+    rate.add(125)
+    clock.now += 0.004
+    rate.add(125)
+    assert rate.steps_per_s() == pytest.approx(250 / 60.0)
+    clock.now += 61.0  # nothing for a window: zero, not the last burst's rate
+    assert rate.steps_per_s() == 0.0
+
+
+def test_a_young_learner_divides_by_its_age_not_the_whole_window(monkeypatch):
+    clock = Clock()
+    monkeypatch.setattr(process.time, "monotonic", clock)
+    rate = process._Rate(window_s=60.0)
+    for _ in range(20):  # 1.5 steps/s, one step at a time as the actors take them
+        clock.now += 1 / 1.5
+        rate.add(1)
+    assert rate.steps_per_s() == pytest.approx(1.5)
+
+
+def test_the_learner_counts_the_actors_steps_before_any_episode_arrives(tmp_path):
+    config = LearnConfig(task="cartpole-swingup", run_dir=str(tmp_path / "run"), port=0,
+                         set=SMALL, preset="cpu-small", tensorboard=False, train=False,
+                         episode_steps=125)  # fmt: skip
+    server = LearnerServer(config)
+    port = server.start()
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+    stub = learner_pb2_grpc.LearnerServiceStub(channel)
+    try:
+        states = np.zeros((3, 5), "<f4")
+        for step in range(4):  # 4 steps of an actor with 3 envs, and one evaluation step
+            stub.Act(learner_pb2.ActRequest(actor_id="a", states=states.tobytes(), shape=[3, 5],
+                                            env_ids=[0, 1, 2], first=[step == 0] * 3,
+                                            explore=True), timeout=60)  # fmt: skip
+        one = learner_pb2.ActRequest(
+            actor_id="e", states=states[:1].tobytes(), shape=[1, 5], env_ids=[0], first=[True],
+            eval=True,
+        )  # fmt: skip
+        stub.Act(one, timeout=60)
+        info = stub.GetInfo(learner_pb2.LearnerInfoRequest(), timeout=5)
+    finally:
+        channel.close()
+        server.stop(0)
+    assert (info.env_steps, info.acted_steps) == (0, 12)  # evaluation steps are not training
+    assert (info.updates, info.updates_target, info.seed_steps) == (0, 0, 40)
+    assert info.episode_steps == 125  # what the actors run, not the task's default 500
+
+
+@pytest.mark.parametrize(
+    ("acted", "updates", "target", "line"),
+    [
+        (600, 0, 0, "random seeding 600/1000"),
+        (1100, 618, 1100, "catch-up updates 618/1100"),
+        (1500, 1480, 1500, "updates 1480"),
+    ],
+)
+def test_the_progress_line_says_what_the_learner_is_doing(acted, updates, target, line):
+    info = SimpleNamespace(acted_steps=acted, seed_steps=1000, updates=updates,
+                           updates_target=target)  # fmt: skip
+    assert _learner_doing(info) == line
+
+
+@pytest.mark.parametrize(
+    ("settings", "steps"),
+    [
+        ({}, 125),  # cartpole at TD-MPC's action repeat 8: 1000 simulator steps / 8
+        ({"action_repeat": 4}, 250),
+        ({"task": "humanoid-stand"}, 150),
+        ({"task": "humanoid-stand", "episode_steps": 100}, 100),
+        ({"task": "mw-door-open"}, 200),
+    ],
+)
+def test_the_learner_is_told_the_episode_length_the_actors_run(settings, steps):
+    assert actor_episode_steps(RunConfig(**settings)) == steps
