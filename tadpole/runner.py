@@ -6,15 +6,19 @@ live progress, and leaves a run folder:
     RUN_DIR/run.json          the resolved config (what `--resume` reads back)
     RUN_DIR/metrics.csv       one row per episode (train and eval), written by the learner
     RUN_DIR/tensorboard/      TensorBoard events
-    RUN_DIR/checkpoint/       the learner's latest checkpoint; episodes.log its episode log
+    RUN_DIR/eval.csv          one row per evaluation round: success rate over its episodes
+    RUN_DIR/checkpoint/       the learner's latest checkpoint (a link to checkpoint-N/);
+                              episodes.log its episode log
     RUN_DIR/videos/           evaluation videos (mp4)
     RUN_DIR/plot.png          text reward and ground-truth return over env steps
     RUN_DIR/logs/*.log        each process's output
 
 Ctrl-C (or SIGTERM) stops the actors first (each drops or finishes its in-flight episode and
 flushes what the learner has not acknowledged), then the learner (final checkpoint), then the
-reward servers. Children also get SIGTERM if this process dies (PR_SET_PDEATHSIG), so nothing
-is orphaned. `tadpole run --resume RUN_DIR` continues a run where it stopped.
+reward servers. Children also get SIGTERM if this process dies (PR_SET_PDEATHSIG, set by
+`tadpole.common.lifeline` after exec: no Python runs between fork and exec), so nothing is
+orphaned. Each process gets a CPU thread budget (`--threads`, `tadpole.common.threads`).
+`tadpole run --resume RUN_DIR` continues a run where it stopped.
 """
 
 from __future__ import annotations

@@ -3,16 +3,26 @@
 - `Act` plans for every actor at once: requests from many actors are queued in the same
   `DynamicBatcher` the reward server uses and planned in one batched MPPI call. Each
   (actor, env) keeps its own warm-start plan. Until `seed_steps` environment steps have been
-  received, training actions are uniform random (the official TD-MPC seeding).
+  received, training actions are uniform random (the official TD-MPC seeding). Planning
+  never waits for training: it uses a frozen copy of the model that the training thread
+  swaps in after every update (at most one update behind), with its own generator.
 - `PutEpisode` appends the episode to the on-disk episode log (fsynced) and only then
   acknowledges it; an (actor, episode) pair already in the log is acknowledged as a duplicate
   and not stored again. Evaluation episodes are logged and reported but not trained on.
+- Every `eval_freq` env steps an evaluation round asks actors (through the acks) for
+  `eval_episodes` evaluation episodes; each round's success rate and episode count go to
+  `eval.csv` (see `Evaluations`). No updates are made past `train_steps`.
 - A training thread does `updates_per_step` gradient updates per environment step received,
   once `seed_steps` are in (so the first update pass catches up on the seed data, as the
   official loop does). Checkpoints (model, optimisers, schedules, counters, replay
-  priorities, RNG state) are written atomically every `checkpoint_every` env steps and at
-  shutdown. On start, a run folder with a log is resumed: the replay buffer is rebuilt from
-  the log and the agent from the checkpoint, so a killed learner loses nothing it acknowledged.
+  priorities, RNG state) are written every `checkpoint_every` env steps and at shutdown, as
+  versioned folders switched to by one atomic rename (a kill at any point leaves a whole
+  one). On start, a run folder with a log is resumed: the replay buffer is rebuilt from the
+  log and the agent from the newest checkpoint, so a killed learner loses nothing it
+  acknowledged. If the training thread dies, health turns NOT_SERVING and the process exits
+  with code 1, for its supervisor to restart it.
+- `--token` (or `TADPOLE_TOKEN`) and `--tls-cert/--tls-key` guard LearnerService as they
+  guard the reward server (`tadpole.common.auth`); health stays open.
 - Metrics go to `metrics.csv` and TensorBoard in the run folder.
 
 `python -m tadpole.learner.process --task cartpole-swingup --run-dir runs/x` or `tadpole learn`.
