@@ -76,6 +76,7 @@ def build_request(
     *,
     variant: str = "",
     negative_prompt: str = "",
+    timestep_seeds: Seeds = None,
 ) -> reward_pb2.ScoreRequest:
     """A ScoreRequest for a (N, H, W, 3) uint8 batch."""
     request = reward_pb2.ScoreRequest(
@@ -86,6 +87,7 @@ def build_request(
         noise_samples=noise_samples,
         variant=variant,
         negative_prompt=negative_prompt,
+        timestep_seeds=[] if timestep_seeds is None else [int(s) for s in timestep_seeds],
     )
     if noise_range is not None:
         request.noise_range.low, request.noise_range.high = noise_range
@@ -162,15 +164,22 @@ class _ClientBase:
         return self.timeout_s if timeout_s is None else timeout_s
 
     @staticmethod
-    def _batch(frames: np.ndarray, seeds: Seeds) -> np.ndarray:
+    def _batch(frames: np.ndarray, seeds: Seeds, timestep_seeds: Seeds = None) -> np.ndarray:
         batch = as_frame_batch(frames)
         if seeds is not None and len(seeds) != batch.shape[0]:
             raise ValueError(f"{len(seeds)} seeds for {batch.shape[0]} frames")
+        if timestep_seeds is not None and len(timestep_seeds) != batch.shape[0]:
+            raise ValueError(f"{len(timestep_seeds)} timestep seeds for {batch.shape[0]} frames")
         return batch
 
     @staticmethod
     def _requests(
-        batch: np.ndarray, chunk: int, prompt: str, seeds: Seeds, **options: Any
+        batch: np.ndarray,
+        chunk: int,
+        prompt: str,
+        seeds: Seeds,
+        timestep_seeds: Seeds = None,
+        **options: Any,
     ) -> list[reward_pb2.ScoreRequest]:
         """The batch as requests of at most `chunk` frames each, in order."""
         return [
@@ -178,6 +187,9 @@ class _ClientBase:
                 batch[start : start + chunk],
                 prompt,
                 None if seeds is None else seeds[start : start + chunk],
+                timestep_seeds=(
+                    None if timestep_seeds is None else timestep_seeds[start : start + chunk]
+                ),
                 **options,
             )
             for start in range(0, batch.shape[0], chunk)
@@ -217,14 +229,17 @@ class RewardClient(_ClientBase):
         noise_samples: int = 0,
         variant: str = "",
         negative_prompt: str = "",
+        timestep_seeds: Seeds = None,
         timeout_s: float | None = None,
     ) -> RewardResult:
         """Score one frame (H, W, 3) or a batch (N, H, W, 3) of uint8 RGB against `prompt`.
 
         Unset options take the server's defaults; `variant` ("paper", "rec", "contrastive"
         with `negative_prompt`) picks how align and rec become the reward (see reward.proto).
+        `timestep_seeds` (one per frame) draw the frames' noise levels: frames that share one
+        share t (one per episode is the authors' way); unset, t comes from each frame's seed.
         """
-        batch = self._batch(frames, seeds)
+        batch = self._batch(frames, seeds, timestep_seeds)
         n = batch.shape[0]
         chunk = n if n == 1 else self._chunk_frames(batch[0].nbytes)
         requests = self._requests(
@@ -232,6 +247,7 @@ class RewardClient(_ClientBase):
             chunk,
             prompt,
             seeds,
+            timestep_seeds,
             noise_range=noise_range,
             w_align=w_align,
             w_rec=w_rec,
@@ -322,14 +338,17 @@ class AsyncRewardClient(_ClientBase):
         noise_samples: int = 0,
         variant: str = "",
         negative_prompt: str = "",
+        timestep_seeds: Seeds = None,
         timeout_s: float | None = None,
     ) -> RewardResult:
         """Score one frame (H, W, 3) or a batch (N, H, W, 3) of uint8 RGB against `prompt`.
 
         Unset options take the server's defaults; `variant` ("paper", "rec", "contrastive"
         with `negative_prompt`) picks how align and rec become the reward (see reward.proto).
+        `timestep_seeds` (one per frame) draw the frames' noise levels: frames that share one
+        share t (one per episode is the authors' way); unset, t comes from each frame's seed.
         """
-        batch = self._batch(frames, seeds)
+        batch = self._batch(frames, seeds, timestep_seeds)
         n = batch.shape[0]
         chunk = n if n == 1 else await self._chunk_frames(batch[0].nbytes)
         requests = self._requests(
@@ -337,6 +356,7 @@ class AsyncRewardClient(_ClientBase):
             chunk,
             prompt,
             seeds,
+            timestep_seeds,
             noise_range=noise_range,
             w_align=w_align,
             w_rec=w_rec,

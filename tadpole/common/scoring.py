@@ -36,7 +36,7 @@ class FrameScorer(Protocol):
     """Scores (N, H, W, 3) uint8 frames against a prompt, one seed per frame.
 
     Options (each unset takes the scorer's default): `noise_range`, `w_align`, `w_rec`,
-    `noise_samples`, `variant`, `negative_prompt`, `timeout_s`.
+    `noise_samples`, `variant`, `negative_prompt`, `timestep_seeds`, `timeout_s`.
     """
 
     def score(
@@ -69,6 +69,7 @@ class InProcessScorer:
         noise_samples: int = 0,
         variant: str = "",
         negative_prompt: str = "",
+        timestep_seeds: Seeds = None,
         timeout_s: float | None = None,
     ) -> RewardResult:
         """Scores the frames here; ValueError for bad input (as the server's INVALID_ARGUMENT)."""
@@ -92,6 +93,11 @@ class InProcessScorer:
             options["variant"] = variant
         if negative_prompt:
             options["negative_prompt"] = negative_prompt
+        if timestep_seeds is not None:
+            if len(timestep_seeds) != batch.shape[0]:
+                n = batch.shape[0]
+                raise ValueError(f"{len(timestep_seeds)} timestep seeds for {n} frames")
+            options["timestep_seeds"] = np.asarray([int(s) for s in timestep_seeds], np.uint64)
         job = self._job(batch, prompt, seed_array, **options)
         (terms,) = self.scorer.score([job])
         self.calls += 1

@@ -105,10 +105,12 @@ def parse_score_request(
     num_train_timesteps: int,
     variant: str | None = None,
     negative_prompt: str | None = None,
+    timestep_seeds: Sequence[int] = (),
 ) -> ScoreJob:
     """Plain request values -> a validated ScoreJob, or InvalidRequest with the reason.
 
     `variant` None or "" means the server default; `negative_prompt` None or "" means none.
+    `timestep_seeds` empty means each frame's noise levels come from its own seed.
     """
     _check_prompt("prompt", prompt, limits)
     chosen, negative = _check_variant(variant, negative_prompt, limits, defaults)
@@ -126,6 +128,10 @@ def parse_score_request(
         if len(seeds)
         else np.frombuffer(secrets.token_bytes(8 * n), dtype=np.uint64).copy()
     )
+    if len(timestep_seeds) not in (0, n):
+        raise InvalidRequest(
+            f"{len(timestep_seeds)} timestep_seeds for {n} frames: send none or one per frame"
+        )
     if noise_range is None:
         noise_range = defaults.noise_range
     low, high = int(noise_range[0]), int(noise_range[1])
@@ -149,4 +155,5 @@ def parse_score_request(
         noise_samples=int(noise_samples),
         variant=chosen,
         negative_prompt=negative,
+        timestep_seeds=np.asarray(timestep_seeds, dtype=np.uint64) if len(timestep_seeds) else None,
     )

@@ -50,6 +50,10 @@ class ScoreJob:
     """How align and rec become the reward (`tadpole.server.reward.variant_reward`)."""
     negative_prompt: str | None = None
     """The contrastive variant's other prompt; only that variant takes one."""
+    timestep_seeds: np.ndarray | None = None
+    """(W,) uint64, one per window: its K noise levels come from this seed instead of its seed
+    in `seeds` (its source noise does not); windows that share one share their noise levels (one
+    t per episode, as the authors' code draws it). None: from `seeds`."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -61,6 +65,10 @@ class ScoreJob:
         if not self.contrastive and self.negative_prompt:
             raise ValueError(
                 f"negative_prompt is only used by the contrastive variant, not {self.variant!r}"
+            )
+        if self.timestep_seeds is not None and len(self.timestep_seeds) != len(self.seeds):
+            raise ValueError(
+                f"{len(self.timestep_seeds)} timestep seeds for {len(self.seeds)} seeds"
             )
 
     @property
@@ -145,6 +153,13 @@ def draw_frame_noise(
     return FrameNoise(torch.cat(ts), torch.stack(eps), vae_noise)
 
 
+def draw_timesteps(seed: int, noise_range: tuple[int, int], noise_samples: int) -> torch.Tensor:
+    """K noise levels (K,) int64 in [low, high) from a timestep seed alone (draw k whatever K)."""
+    gen = torch.Generator(device="cpu").manual_seed(int(seed))
+    low, high = noise_range
+    return torch.randint(low, high, (noise_samples,), generator=gen)
+
+
 def draw_batch_noise(
     jobs: Sequence[ScoreJob], latent_shape: tuple[int, int, int], *, vae_sample: bool
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -154,11 +169,15 @@ def draw_batch_noise(
     """
     ts, eps, vae = [], [], []
     for job in jobs:
-        for seed in job.seeds:
+        for i, seed in enumerate(job.seeds):
             d = draw_frame_noise(
                 int(seed), latent_shape, job.noise_range, job.noise_samples, vae_sample=vae_sample
             )
-            ts.append(d.timesteps)
+            ts.append(
+                d.timesteps  # t from the seed; with a timestep seed, t from that (eps unchanged)
+                if job.timestep_seeds is None
+                else draw_timesteps(int(job.timestep_seeds[i]), job.noise_range, job.noise_samples)
+            )
             eps.append(d.noise)
             if d.vae_noise is not None:
                 vae.append(d.vae_noise)

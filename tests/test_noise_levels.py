@@ -1,0 +1,124 @@
+"""The noise level t: one per episode (the authors' draw) or one per frame (the frame's seed).
+
+A request's `timestep_seeds` fix the frames' noise levels: frames that share one share t, while
+each frame's source noise still comes from its own seed. The actor sends one per episode by
+default (`ActorConfig.noise_level`).
+"""
+
+from __future__ import annotations
+
+import base64
+
+import grpc
+import numpy as np
+import pytest
+import torch
+
+from tadpole.client import RewardClient, build_request
+from tadpole.server.scorer import ScoreJob, draw_batch_noise, draw_timesteps
+
+PROMPT = "a person standing"
+LATENT = (4, 8, 8)
+
+
+def job(frames, seeds, timestep_seeds=None, **kw) -> ScoreJob:
+    ts = None if timestep_seeds is None else np.asarray(timestep_seeds, np.uint64)
+    return ScoreJob(frames, PROMPT, np.asarray(seeds, np.uint64), timestep_seeds=ts, **kw)
+
+
+def test_a_timestep_seed_sets_t_and_leaves_the_source_noise_alone(frames) -> None:
+    seeds = [11, 12, 13, 14]
+    plain = draw_batch_noise([job(frames[:4], seeds)], LATENT, vae_sample=True)
+    fixed = draw_batch_noise([job(frames[:4], seeds, [7, 7, 8, 8])], LATENT, vae_sample=True)
+    torch.testing.assert_close(fixed[1], plain[1], rtol=0, atol=0)  # eps: per frame, unchanged
+    assert fixed[2] is not None and plain[2] is not None
+    torch.testing.assert_close(fixed[2], plain[2], rtol=0, atol=0)  # VAE noise too
+    t7, t8 = int(draw_timesteps(7, (400, 500), 1)[0]), int(draw_timesteps(8, (400, 500), 1)[0])
+    assert fixed[0].tolist() == [t7, t7, t8, t8]
+    assert len(set(plain[0].tolist())) > 1  # per-frame draws differ (seeds 11..14)
+    # K draws per frame: K levels from the timestep seed, draw k the same whatever K is.
+    k3 = draw_batch_noise(
+        [job(frames[:2], [1, 2], [7, 7], noise_samples=3)], LATENT, vae_sample=False
+    )
+    assert k3[0].tolist() == draw_timesteps(7, (400, 500), 3).tolist() * 2
+    assert k3[0][0] == t7
+    with pytest.raises(ValueError, match="3 timestep seeds for 4 seeds"):
+        job(frames[:4], seeds, [1, 2, 3])
+
+
+def test_batch_invariance_holds_with_one_t_per_episode(tiny_scorer, frames) -> None:
+    """Frames of two episodes in one request score as each frame does alone."""
+    seeds = np.arange(200, 208)
+    episode_t = [5, 5, 5, 5, 9, 9, 9, 9]
+    batched = tiny_scorer.score([job(frames, seeds, episode_t)])[0]
+    assert len(set(batched.timesteps[:4].tolist())) == 1
+    assert len(set(batched.timesteps[4:].tolist())) == 1
+    for i in range(len(frames)):
+        single = tiny_scorer.score([job(frames[i : i + 1], seeds[i : i + 1], episode_t[i : i + 1])])
+        np.testing.assert_allclose(single[0].reward, batched.reward[i : i + 1], atol=1e-5, rtol=0)
+        assert single[0].timesteps[0] == batched.timesteps[i]
+    per_frame = tiny_scorer.score([job(frames, seeds)])[0]
+    assert not np.allclose(per_frame.reward, batched.reward)  # t differs, so the rewards do
+
+
+def test_the_server_scores_an_episode_at_one_t_and_a_retry_is_identical(serve, frames) -> None:
+    server = serve(scorer="mock")
+    episodes = 12
+    batch = np.concatenate([frames[:4]] * 3)  # (12, H, W, 3): 3 episodes of 4 frames
+    seeds = np.arange(1000, 1012)
+    ts: list[list[int]] = []
+    with RewardClient(f"127.0.0.1:{server.port}") as client:
+        for e in range(episodes // 3):
+            timestep_seeds = np.repeat(np.arange(3) + 10 * e, 4)  # one per episode
+            first = client.score(batch, PROMPT, seeds + 100 * e, timestep_seeds=timestep_seeds)
+            retry = client.score(batch, PROMPT, seeds + 100 * e, timestep_seeds=timestep_seeds)
+            np.testing.assert_array_equal(retry.rewards, first.rewards)
+            np.testing.assert_array_equal(retry.timesteps, first.timesteps)
+            for steps in first.timesteps.reshape(3, 4):
+                assert len(set(steps.tolist())) == 1  # every frame of an episode: one t
+                assert 400 <= steps[0] < 500
+                ts.append(steps.tolist())
+        assert len({t[0] for t in ts}) > 1  # a new t for each episode
+        per_frame = client.score(batch, PROMPT, seeds)
+        assert len(set(per_frame.timesteps.tolist())) > 4  # the per-frame draw stays
+        fixed = client.score(
+            batch[:2], PROMPT, [1, 2], noise_range=(450, 451), timestep_seeds=[3, 4]
+        )
+        assert fixed.timesteps.tolist() == [450, 450]  # drawn within the request's range
+        with pytest.raises(ValueError, match="2 timestep seeds for 3 frames"):
+            client.score(batch[:3], PROMPT, [1, 2, 3], timestep_seeds=[5, 6])
+        request = build_request(batch[:3], PROMPT, [1, 2, 3], None, None, None, 0)
+        request.timestep_seeds[:] = [5, 6]
+        with pytest.raises(grpc.RpcError) as err:
+            client.stub.Score(request, timeout=10)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "2 timestep_seeds for 3 frames" in err.value.details()
+
+
+def test_http_takes_timestep_seeds_as_grpc_does(serve, frames) -> None:
+    import httpx
+
+    from tadpole.server.http import HttpServer, create_app
+
+    server = serve(scorer="mock")
+    http = HttpServer(create_app(lambda: server.core), "127.0.0.1", 0)
+    port = http.start()
+    try:
+        with RewardClient(f"127.0.0.1:{server.port}") as client:
+            expected = client.score(frames[:4], PROMPT, [1, 2, 3, 4], timestep_seeds=[9, 9, 8, 8])
+        body = {
+            "prompt": PROMPT,
+            "frames": base64.b64encode(frames[:4].tobytes()).decode(),
+            "shape": list(frames[:4].shape),
+            "seeds": [1, 2, 3, 4],
+            "timestep_seeds": [9, 9, 8, 8],
+        }
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as web:
+            got = web.post("/v1/score", json=body)
+            bad = web.post("/v1/score", json={**body, "timestep_seeds": [9]})
+    finally:
+        http.stop()
+    assert got.status_code == 200
+    assert got.json()["timesteps"] == expected.timesteps.tolist()
+    np.testing.assert_allclose(got.json()["rewards"], expected.rewards, rtol=0, atol=0)
+    assert bad.status_code == 422 and "1 timestep_seeds for 4 frames" in bad.text
