@@ -958,6 +958,8 @@ def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
         if not config.resume:
             check_config(config)
             tdmpc_config(config, config.preset or "")  # a bad --set item
+        if config.threads != "auto":
+            parse_budget(config.threads, budget_for(1, 1))  # a bad --threads item
     except (ValueError, FileNotFoundError) as e:  # FileNotFoundError: ModelNotFoundError
         print(f"tadpole run: {e}", file=sys.stderr)
         return 2
