@@ -84,18 +84,25 @@ def channel_target(addresses: str | Sequence[str]) -> str:
     )
 
 
+RETRY_BUFFER_HEADROOM_BYTES = 64 * 1024
+"""Room in the retry buffer beyond the largest message, for its framing and metadata."""
+
+
 def channel_options(
     max_message_bytes: int, *, retry: bool = True, max_reconnect_backoff_s: float = 5.0
 ) -> list[tuple[str, object]]:
     """Channel options shared by the sync and async clients and their video sessions.
 
     Reconnects back off from 0.25 s to at most `max_reconnect_backoff_s` (gRPC's default cap
-    is 120 s), so a client finds a restarted server within seconds, not minutes.
+    is 120 s), so a client finds a restarted server within seconds, not minutes. gRPC can
+    retry a call only while its request still fits the per-call retry buffer (256 KiB by
+    default, less than 480x480 frames): the buffer is as large as the largest message sent.
     """
     cap_ms = max(1, int(max_reconnect_backoff_s * 1000))
     return [
         ("grpc.service_config", json.dumps(service_config(retry))),
         ("grpc.enable_retries", int(retry)),
+        ("grpc.per_rpc_retry_buffer_size", max_message_bytes + RETRY_BUFFER_HEADROOM_BYTES),
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.max_receive_message_length", max_message_bytes),
         ("grpc.initial_reconnect_backoff_ms", min(250, cap_ms)),
