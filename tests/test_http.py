@@ -8,8 +8,8 @@ queue that fills up over gRPC answers 429 over HTTP.
 from __future__ import annotations
 
 import base64
+import socket
 import threading
-import time
 
 import grpc
 import httpx
@@ -261,34 +261,41 @@ def test_body_over_the_message_limit_is_413_by_header_and_by_length(serve, http)
 
 
 def test_full_queue_is_429_across_protocols(serve, http, frames):
-    server = serve(scorer="mock", mock_latency_ms=400, max_batch=1, max_delay_ms=0, max_queue=1)
+    from test_server_limits import GatedScorer, wait_until
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_batch=1, max_delay_ms=0, max_queue=1)
     client = http(lambda: server.core)
     stub = reward_pb2_grpc.RewardServiceStub(grpc.insecure_channel(f"127.0.0.1:{server.port}"))
     request = reward_pb2.ScoreRequest(
         prompt=PROMPT, frames=frames[:1].tobytes(), shape=[1, 64, 64, 3]
     )
-    running = stub.Score.future(request, timeout=30)  # over gRPC: in the model
-    time.sleep(0.05)
+    running = stub.Score.future(request, timeout=120)  # over gRPC: in the model
+    assert scorer.entered.wait(60)
     queued: dict = {}
     thread = threading.Thread(target=lambda: queued.update(r=post_json(client, frames[:1])))
     thread.start()  # over HTTP: waiting in the same queue
-    time.sleep(0.1)
+    wait_until(lambda: server.core.batcher.depth == 1, "the HTTP request is queued")
     full = post_msgpack(client, frames[:1])
     assert "queue full" in assert_one_line(full, 429)
     assert full.headers["retry-after"] == "1"
-    thread.join(10)
+    scorer.gate.set()
+    thread.join(60)
     assert queued["r"].status_code == 200 and len(running.result().rewards) == 1
 
 
 def test_deadline_is_504_and_the_work_is_dropped(serve, http, frames):
-    server = serve(scorer="mock", mock_latency_ms=800, max_batch=1, max_delay_ms=0)
+    from test_server_limits import GatedScorer, wait_until
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_batch=1, max_delay_ms=0)
     client = http(lambda: server.core)
     stub = reward_pb2_grpc.RewardServiceStub(grpc.insecure_channel(f"127.0.0.1:{server.port}"))
     request = reward_pb2.ScoreRequest(
         prompt=PROMPT, frames=frames[:1].tobytes(), shape=[1, 64, 64, 3]
     )
-    blocker = stub.Score.future(request, timeout=30)
-    time.sleep(0.05)
+    blocker = stub.Score.future(request, timeout=120)
+    assert scorer.entered.wait(60)
     by_header = client.post(
         "/v1/score", json=json_body(frames[:1]), headers={"x-timeout-seconds": "0.1"}
     )
@@ -298,14 +305,15 @@ def test_deadline_is_504_and_the_work_is_dropped(serve, http, frames):
     # a client that hangs up while queued: its work is dropped too
     with pytest.raises(httpx.ReadTimeout):
         client.post("/v1/score", json=json_body(frames[:1]), timeout=0.1)
+    queue = server.core.batcher._queue
+    wait_until(
+        lambda: len(queue) == 3 and all(p.future.cancelled() for p in queue),
+        "the server dropped the three abandoned requests",
+    )
+    scorer.gate.set()
     blocker.result()
-    assert post_json(client, frames[:1]).status_code == 200  # queued behind anything left
-    stats = server.core.batcher.stats
-    until = time.monotonic() + 5
-    while stats.batches < 2 and time.monotonic() < until:
-        time.sleep(0.01)
-    time.sleep(0.05)
-    assert stats.batches == 2  # the blocker and the last request: the others were dropped
+    assert post_json(client, frames[:1]).status_code == 200  # queued behind the dropped ones
+    assert len(scorer.calls) == 2  # the blocker and the last request: the others were dropped
 
 
 def test_503_while_loading_and_health_after(serve, http, frames):
@@ -434,3 +442,155 @@ def test_http_server_reports_the_port_and_refuses_a_taken_one(serve):
             HttpServer(create_app(lambda: server.core), "127.0.0.1", port).start()
     finally:
         first.stop()
+
+
+# -- hostile clients (issue #14) -------------------------------------------------------------
+
+
+def raw_connection(port: int) -> socket.socket:
+    conn = socket.create_connection(("127.0.0.1", port), timeout=60)
+    return conn
+
+
+def closed_by_server(conn: socket.socket) -> bool:
+    """Block until the server closes the connection (True) or answers something (False).
+
+    The 60 s socket timeout only detects a server that never closes (the bug)."""
+    try:
+        return conn.recv(65536) == b""
+    except ConnectionResetError:
+        return True
+
+
+def test_a_half_sent_request_head_is_closed_after_the_header_timeout(serve):
+    """Before: heads that never finished stayed open for good (20,000 of them exhausted the
+    file descriptors)."""
+    server = serve(scorer="mock")
+    http_server = HttpServer(create_app(lambda: server.core), header_timeout_s=0.3)
+    port = http_server.start()
+    try:
+        silent = raw_connection(port)  # sends nothing at all
+        half = raw_connection(port)
+        half.sendall(b"POST /v1/score HTTP/1.1\r\nHost: x\r\nContent-Type: applic")
+        assert closed_by_server(silent) and closed_by_server(half)
+        kept = raw_connection(port)  # keep-alive: the next head gets the same bound
+        kept.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        answer = b""
+        while b"SERVING" not in answer:  # head and body may come in two reads
+            chunk = kept.recv(65536)
+            assert chunk, answer
+            answer += chunk
+        kept.sendall(b"GET /healthz HTTP/1.1\r\nHost")
+        assert closed_by_server(kept)
+    finally:
+        http_server.stop()
+
+
+def test_a_body_shorter_than_its_content_length_is_408(serve):
+    """Before: a body that never arrived held the request (and its connection) forever."""
+    server = serve(scorer="mock", http_body_timeout_s=0.3)
+    http_server = HttpServer(create_app(lambda: server.core))
+    port = http_server.start()
+    try:
+        conn = raw_connection(port)
+        conn.sendall(
+            b"POST /v1/score HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 1000\r\n\r\n{"prompt": '
+        )
+        answer = conn.recv(65536)
+        assert answer.startswith(b"HTTP/1.1 408") and b"not received within 0.3 s" in answer
+        assert server.core.admission.bytes == 0  # its reserved bytes were released
+    finally:
+        http_server.stop()
+
+
+def test_connections_past_the_bound_are_closed_on_accept(serve):
+    server = serve(scorer="mock")
+    http_server = HttpServer(create_app(lambda: server.core), max_connections=3)
+    port = http_server.start()
+    try:
+        held = [raw_connection(port) for _ in range(3)]
+        extra = raw_connection(port)
+        assert closed_by_server(extra)
+        for conn in held:
+            conn.close()
+        from test_server_limits import wait_until
+
+        state = http_server.server.server_state
+        wait_until(lambda: not state.connections, "the server saw the clients close")
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            assert client.get("/healthz").status_code == 200
+    finally:
+        http_server.stop()
+
+
+def test_accept_failures_are_logged_as_one_rate_limited_line(monkeypatch, caplog):
+    """Before: each failed accept (EMFILE) logged a traceback: 57k of them, 25 MB, in
+    seconds."""
+    import asyncio
+
+    from tadpole.server import http as http_module
+
+    monkeypatch.setattr(http_module, "_LOOP_LOG", http_module._RateLimitedLog(every_s=3600))
+    loop = asyncio.new_event_loop()
+    try:
+        context = {
+            "message": "socket.accept() out of system resource",
+            "exception": OSError(24, "Too many open files"),
+        }
+        with caplog.at_level("WARNING", logger="tadpole.server.http"):
+            for _ in range(1000):
+                http_module._quiet_loop_errors(loop, context)
+    finally:
+        loop.close()
+    records = [r for r in caplog.records if r.name == "tadpole.server.http"]
+    assert len(records) == 1 and records[0].exc_info is None
+    assert "Too many open files" in records[0].getMessage()
+
+
+def test_request_bytes_in_flight_are_bounded_across_protocols(serve, http):
+    """Before: 8 concurrent 55 MB bodies took RSS from 291 to 1,871 MB."""
+    from test_server_limits import GatedScorer
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_inflight_mb=0.5, max_message_mb=0.4)
+    client = http(lambda: server.core)
+    big = np.zeros((1, 300, 300, 3), np.uint8)  # 270 KB: two do not fit in 512 KiB
+    stub = reward_pb2_grpc.RewardServiceStub(grpc.insecure_channel(f"127.0.0.1:{server.port}"))
+    held = stub.Score.future(
+        reward_pb2.ScoreRequest(prompt=PROMPT, frames=big.tobytes(), shape=[1, 300, 300, 3]),
+        timeout=120,
+    )
+    assert scorer.entered.wait(60)
+    refused = post_msgpack(client, big)
+    assert "request bytes are in flight" in assert_one_line(refused, 429)
+    scorer.gate.set()
+    assert len(held.result().rewards) == 1
+    assert post_msgpack(client, big).status_code == 200
+
+
+def test_openapi_states_every_per_field_limit(serve, http):
+    """Before: an empty prompt or an empty shape was schema-valid but refused."""
+    import jsonschema
+
+    server = serve(scorer="mock", max_request_frames=9, max_frame_side=128, max_batch=8)
+    spec = http(lambda: server.core).get("/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    schema = {**schemas["ScoreRequestJson"], "components": {"schemas": schemas}}
+    validator = jsonschema.Draft202012Validator(schema)
+    good = json_body(np.zeros((1, 8, 8, 3), np.uint8))
+    assert validator.is_valid(good)
+    for bad in (
+        {"prompt": ""},
+        {"prompt": "   "},
+        {"prompt": "a" * 513},
+        {"shape": []},
+        {"shape": [10, 8, 8, 3]},
+        {"shape": [1, 129, 8, 3]},
+        {"shape": [1, 8, 8, 4]},
+        {"noise_samples": 9},
+        {"w_align": -1.0},
+        {"variant": "nonsense"},
+        {"seeds": list(range(10))},
+    ):
+        assert not validator.is_valid({**good, **bad}), bad

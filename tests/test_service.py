@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import grpc
 import numpy as np
@@ -112,23 +111,27 @@ BAD_REQUESTS = {
 
 
 def test_every_bad_input_is_invalid_argument_while_a_good_request_succeeds(serve, frames):
-    server = serve(scorer="mock", mock_latency_ms=300, max_delay_ms=1)
+    from test_server_limits import GatedScorer
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_delay_ms=1)
     stub = stub_for(server)
     good: dict = {}
 
     def good_call():
-        good["response"] = stub.Score(request(frames, seeds=list(range(8))), timeout=30)
+        good["response"] = stub.Score(request(frames, seeds=list(range(8))), timeout=120)
 
     thread = threading.Thread(target=good_call)
     thread.start()
-    time.sleep(0.05)  # the good request is in the model now
+    assert scorer.entered.wait(60)  # the good request is in the model now
     for name, fields in BAD_REQUESTS.items():
         with pytest.raises(grpc.RpcError) as e:
             stub.Score(request(frames, **fields), timeout=10)
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, name
         details = e.value.details()
         assert details and "\n" not in details and "Traceback" not in details, name
-    thread.join(30)
+    scorer.gate.set()
+    thread.join(60)
     assert len(good["response"].rewards) == 8
     # ... and the server still serves.
     assert len(stub.Score(request(frames[:1]), timeout=10).rewards) == 1
@@ -175,31 +178,38 @@ def test_health_is_serving_only_after_the_model_is_loaded(serve, frames):
 
 
 def test_expired_deadline_is_answered_and_the_work_dropped(serve, frames):
-    server = serve(scorer="mock", mock_latency_ms=400, max_batch=1, max_delay_ms=0)
+    from test_server_limits import GatedScorer
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_batch=1, max_delay_ms=0)
     stub = stub_for(server)
-    blocker = stub.Score.future(request(frames[:1]), timeout=30)
-    time.sleep(0.05)
+    blocker = stub.Score.future(request(frames[:1]), timeout=120)
+    assert scorer.entered.wait(60)
     with pytest.raises(grpc.RpcError) as e:
-        stub.Score(request(frames[:1]), timeout=0.1)
+        stub.Score(request(frames[:1], prompt="expired"), timeout=0.1)
     assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    scorer.gate.set()
     blocker.result()
-    time.sleep(0.1)
-    stats = server.core.batcher.stats
-    assert stats.batches == 1  # the expired request was never computed
-    assert stats.expired == 1 and stats.items == 1
+    stub.Score(request(frames[:1], prompt="after"), timeout=60)  # queued behind the expired one
+    prompts = [job[2] for call in scorer.calls for job in call]
+    assert prompts == [PROMPT, "after"]  # the expired request was never computed
 
 
 def test_full_queue_is_resource_exhausted(serve, frames):
-    server = serve(scorer="mock", mock_latency_ms=400, max_batch=1, max_delay_ms=0, max_queue=1)
+    from test_server_limits import GatedScorer, wait_until
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_batch=1, max_delay_ms=0, max_queue=1)
     stub = stub_for(server)
-    running = stub.Score.future(request(frames[:1]), timeout=30)
-    time.sleep(0.05)
-    queued = stub.Score.future(request(frames[:1]), timeout=30)
-    time.sleep(0.05)
+    running = stub.Score.future(request(frames[:1]), timeout=120)
+    assert scorer.entered.wait(60)
+    queued = stub.Score.future(request(frames[:1]), timeout=120)
+    wait_until(lambda: server.core.batcher.depth == 1, "the second request is queued")
     with pytest.raises(grpc.RpcError) as e:
-        stub.Score(request(frames[:1]), timeout=5)
+        stub.Score(request(frames[:1]), timeout=30)
     assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     assert "queue full" in e.value.details()
+    scorer.gate.set()
     assert len(running.result().rewards) == 1 and len(queued.result().rewards) == 1
 
 
