@@ -32,6 +32,7 @@ from PIL import Image
 from tadpole.common.scoring import FrameScorer, RewardResult
 
 Mode = Literal["replace", "add"]
+Alignment = Literal["reset", "step"]
 Camera = int | str
 Size = int | tuple[int, int]
 
@@ -348,6 +349,10 @@ class TadpoleVideoReward(gym.Wrapper):
     every step; it is always in `info["gt_reward"]`. The client must offer
     `video_session(prompt, n, stride, **options)` (`RewardClient` does); the server needs
     `tadpole serve --video-scorer ...`. Episode e is streamed with seed `frame_seed(seed, 0, e, 0)`.
+
+    `alignment="reset"` (the authors' windows, the default) streams the reset frame o_0 first,
+    at `reset()`, so the first window is o_0 .. o_{n-1}; `"step"` starts at the frame after
+    step 0 (o_0 unused). Either way step t's reward is at index t.
     """
 
     def __init__(
@@ -365,18 +370,26 @@ class TadpoleVideoReward(gym.Wrapper):
         size: Size | None = None,
         seed: int = 0,
         session_options: Mapping[str, Any] | None = None,
+        alignment: Alignment = "reset",
     ):
         super().__init__(env)
         _require_rgb_array(env.render_mode)
         self.settings = _Settings(prompt, client, mode, weight, size, seed, None)
         if delivery not in ("delayed", "episode_end"):
             raise ValueError(f"delivery must be 'delayed' or 'episode_end', got {delivery!r}")
+        if alignment not in ("reset", "step"):
+            raise ValueError(f"alignment must be 'reset' or 'step', got {alignment!r}")
+        self.alignment = alignment
         if not hasattr(client, "video_session"):
             raise TypeError("the client has no video_session(); use tadpole.client.RewardClient")
         if camera is not None:
             select_camera(env, camera)
         self.n, self.stride, self.delivery = n, stride, delivery
         self.session_options = dict(session_options or {})
+        from tadpole.protos import video_pb2
+
+        if "alignment" in video_pb2.VideoStart.DESCRIPTOR.fields_by_name:
+            self.session_options.setdefault("alignment", alignment)
         self.episode = -1
         self._session: Any = None
 
@@ -400,6 +413,8 @@ class TadpoleVideoReward(gym.Wrapper):
             seed=frame_seed(self.settings.seed, 0, self.episode, 0),
             **self.session_options,
         )
+        if self.alignment == "reset":  # o_0 opens the first window
+            self._session.send(prepare_frame(self.env.render(), self.settings.size))
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:

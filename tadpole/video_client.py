@@ -77,22 +77,44 @@ def _channel(
 
 
 def _set_common(message: Any, seed: int | None, options: dict[str, Any]) -> None:
-    """Sets the session's seed and reward options (each unset keeps the server default)."""
+    """Sets the session's seed and reward options (each unset keeps the server default).
+
+    `noise_range`, `w_align`, `w_rec` and `alignment` are fields of the message; `variant`,
+    `negative_prompt` and `noise_samples` go in its `params` (RewardParams), where it has one.
+    """
     if seed is not None:
         message.seed = int(seed)
-    fields = message.DESCRIPTOR.fields_by_name
+    top = message.DESCRIPTOR.fields_by_name
+    nested = message.params.DESCRIPTOR.fields_by_name if "params" in top else {}
+    settable = {n for n in top if n not in _NOT_OPTIONS} | set(nested)
     for name, value in options.items():
         if value is None:
             continue
-        if name not in fields:
+        if name not in settable:
             raise ValueError(
                 f"this server contract has no video option {name!r} "
-                f"(known: {', '.join(sorted(fields))})"
+                f"(known: {', '.join(sorted(settable))})"
             )
+        target = message if name in top else message.params
+        field = target.DESCRIPTOR.fields_by_name[name]
         if name == "noise_range":
-            message.noise_range.low, message.noise_range.high = (int(v) for v in value)
+            target.noise_range.low, target.noise_range.high = (int(v) for v in value)
+        elif field.enum_type is not None and isinstance(value, str):
+            setattr(target, name, _enum_value(field, value))
         else:
-            setattr(message, name, value)
+            setattr(target, name, value)
+
+
+_NOT_OPTIONS = frozenset({"prompt", "window", "stride", "seed", "frames", "shape", "params"})
+
+
+def _enum_value(field: Any, value: str) -> int:
+    """An enum field's number from a lower-case name ("reset" for ALIGNMENT_RESET or RESET)."""
+    names = field.enum_type.values_by_name
+    for candidate in (value, value.upper(), f"{field.name}_{value}".upper()):
+        if candidate in names:
+            return int(names[candidate].number)
+    raise ValueError(f"{field.name} must be one of {', '.join(names)}, got {value!r}")
 
 
 def _one_frame(frame: np.ndarray) -> np.ndarray:

@@ -26,7 +26,7 @@ rendering.ensure_gl_backend()  # before anything imports mujoco
 from tadpole.actor import process  # noqa: E402
 from tadpole.actor.config import ActorConfig  # noqa: E402
 from tadpole.actor.envs import make_env  # noqa: E402
-from tadpole.episodes import Episode, EpisodeError, decode_episode  # noqa: E402
+from tadpole.common.episodes import Episode, EpisodeError, decode_episode  # noqa: E402
 from tadpole.protos import learner_pb2, learner_pb2_grpc  # noqa: E402
 from tadpole.server.mock import MockScorer  # noqa: E402
 from tadpole.server.scorer import ScoreJob  # noqa: E402
@@ -182,7 +182,7 @@ def reward(serve):
 def actor_config(reward, learner, tmp_path: Path, **overrides) -> ActorConfig:
     fields = dict(
         env=TASK,
-        reward_server=f"127.0.0.1:{reward.port}",
+        reward_server=f"127.0.0.1:{reward.port}" if reward is not None else "127.0.0.1:1",
         learner=learner if isinstance(learner, str) else learner.address,
         num_envs=2,
         seed=3,
@@ -533,3 +533,128 @@ def test_sigterm_stops_a_real_actor_process_cleanly(reward, learner, tmp_path):
     count = learner.stores
     assert count % 2 == 0  # whole rounds only: the round in flight was dropped, not half-sent
     assert_exactly_once(learner.episodes, count, replace(cfg, episodes=count))
+
+
+# --- Video-TADPoLe: one streaming session per env episode ---------------------------------------
+
+
+def rerender(ep: Episode, cfg: ActorConfig, previous: int) -> np.ndarray:
+    """The (T, H, W, 3) frames an episode's actions render on a fresh env with its seed
+    (after `previous` earlier episodes of the same env)."""
+    env = make_env(TASK, seed=ep.seed, render_size=64, render_quality="fast")
+    try:
+        obs, _ = env.reset(seed=ep.seed)
+        for _ in range(previous):
+            obs, _ = env.reset()
+        np.testing.assert_array_equal(obs, ep.obs[0])
+        frames = [env.render()] if cfg.video_alignment == "reset" else []  # o_0
+        for action in ep.action:
+            env.step(action)
+            frames.append(env.render())
+        return np.stack(frames)
+    finally:
+        env.close()
+
+
+def assert_video_rewards_are_offline_clips(episodes, cfg: ActorConfig, address: str) -> None:
+    """Each episode's rewards equal ScoreClip of its re-rendered frames with its seed."""
+    from tadpole.client import RewardClient
+    from tadpole.protos import video_pb2
+
+    n, stride = cfg.video_windowing()
+    # Without an alignment field ScoreClip scores the same windows labelled "step" (o_0 has
+    # its own reward): the reset alignment's rewards are those of frames 1..T.
+    options = {}
+    if "alignment" in video_pb2.ScoreClipRequest.DESCRIPTOR.fields_by_name:
+        options["alignment"] = cfg.video_alignment
+    with RewardClient(address) as client:
+        for ep in episodes:
+            frames = rerender(ep, cfg, ep.episode // cfg.num_envs)
+            seed = process.video_seed(cfg.seed, cfg.actor_id, ep.episode)
+            clip = client.score_clip(frames, ep.prompt, n, stride, seed=seed, **options)
+            offline = clip.rewards if options or cfg.video_alignment == "step" else clip.rewards[1:]
+            np.testing.assert_allclose(ep.text_reward, offline, rtol=1e-6)
+            np.testing.assert_allclose(ep.view_rewards[:, 0], ep.text_reward)
+            np.testing.assert_allclose(ep.reward, ep.text_reward)
+
+
+@pytest.fixture
+def video_reward(serve):
+    return serve(scorer="mock", video_scorer="mock")
+
+
+def test_video_episodes_arrive_once_with_the_offline_clip_rewards(video_reward, learner, tmp_path):
+    cfg = actor_config(
+        video_reward, learner, tmp_path, episodes=4, video=True, video_window=4, video_stride=2
+    )
+    assert cfg.video_windowing() == (4, 2)
+    run = Running(cfg)
+    assert run.join() == 0
+    assert_exactly_once(learner.episodes, 4, cfg)
+    assert run.actor.stats.video_replays == 0
+    assert_video_rewards_are_offline_clips(
+        list(learner.episodes.values()), cfg, f"127.0.0.1:{video_reward.port}"
+    )
+
+
+def test_a_broken_video_stream_replays_the_episode_to_a_new_session(
+    serve, video_reward, learner, tmp_path
+):
+    """The reward server restarts mid-episode: the broken streams are replayed frame by frame to
+    new sessions with the same seeds; every episode still arrives once, rewards unchanged."""
+    cfg = actor_config(video_reward, learner, tmp_path, episodes=None, video=True)
+    run = Running(cfg)
+    wait_for(lambda: learner.stores >= 2, "two episodes")
+    port = video_reward.port
+    video_reward.stop(0)
+    wait_for(lambda: run.actor.scorer is not None and run.actor.scorer.failures > 0, "a failure")
+    restarted = serve(scorer="mock", video_scorer="mock", port=port)
+    stored_at_restart = learner.stores
+    wait_for(lambda: learner.stores >= stored_at_restart + 4, "episodes after the restart")
+    assert run.finish() == 0
+    stats = run.actor.stats
+    assert_exactly_once(learner.episodes, stats.episodes, run.actor.config)
+    assert stats.video_replays > 0
+    assert_video_rewards_are_offline_clips(
+        list(learner.episodes.values()), run.actor.config, f"127.0.0.1:{restarted.port}"
+    )
+
+
+def test_video_settings_are_checked():
+    with pytest.raises(ValueError, match="video_window is for --video"):
+        ActorConfig(video_window=4)
+    with pytest.raises(ValueError, match="video_stride .5. must be at most video_window .4."):
+        ActorConfig(video=True, video_window=4, video_stride=5)
+    assert ActorConfig(env="dog-walk", video=True).video_windowing() == (4, 1)
+
+
+def test_an_in_process_scorer_stands_in_for_the_reward_server(tmp_path):
+    """The same Actor with `InProcessScorer(MockScorer())` in place of the remote client (no
+    reward server at all) gives the rewards the mock server gives."""
+    from tadpole.common.scoring import InProcessScorer
+
+    out = tmp_path / "episodes.msgpack"
+    cfg = actor_config(None, "none", tmp_path, output=str(out), episodes=2)
+    scorer = InProcessScorer(MockScorer())
+    actor = process.Actor(cfg, scorer=scorer)
+    assert actor.run() == 0
+    assert scorer.calls == STEPS  # one request per lockstep step, both envs in it
+    replay(list(process.read_episodes(out)), cfg)
+
+
+class _Failing(MockScorer):
+    """A mock that stands in for a scorer with a bug: every call raises."""
+
+    def score(self, jobs):
+        raise RuntimeError("a deterministic scorer bug")
+
+
+def test_a_deterministic_server_failure_stops_the_actor_instead_of_looping(
+    serve, learner, tmp_path, capsys
+):
+    server = serve(scorer_factory=_Failing)
+    cfg = actor_config(server, learner, tmp_path, episodes=1)
+    run = Running(cfg)
+    assert run.join() == 1
+    assert run.actor.scorer is not None and run.actor.scorer.failures == 0  # never retried
+    assert "Score on reward server" in capsys.readouterr().err

@@ -24,11 +24,20 @@ import gymnasium as gym  # noqa: E402
 
 from tadpole.client import RewardClient  # noqa: E402
 from tadpole.gym import frame_seed, prepare_frame  # noqa: E402
+from tadpole.protos import video_pb2  # noqa: E402
 from tadpole.server.mock import MockScorer  # noqa: E402
 from tadpole.server.scorer import ScoreJob  # noqa: E402
 
 PROMPT = "a pole balanced upright"
 SIDE = 64
+RESET = (
+    {"alignment": "reset"}
+    if "alignment" in video_pb2.ScoreClipRequest.DESCRIPTOR.fields_by_name
+    else {}
+)
+"""ScoreClip in the authors' alignment (o_0 first), as the video wrapper streams by default.
+Without the field, ScoreClip labels the same windows "step" (o_0 has its own reward): the
+wrapper's rewards are then those of frames 1..T."""
 
 
 class RecordingScorer(MockScorer):
@@ -325,7 +334,6 @@ def test_video_wrapper_streams_each_frame_once_and_delivers_every_steps_reward(s
     """Video mode: rewards arrive late (or at the end) but sum to the episode's text return,
     which equals offline scoring of the same frames with the same seed (ScoreClip)."""
     from tadpole.gym import TadpoleVideoReward
-    from tadpole.video_client import score_clip
 
     server = serve(video_scorer="mock")
     steps, n, stride = 9, 4, 2
@@ -333,7 +341,7 @@ def test_video_wrapper_streams_each_frame_once_and_delivers_every_steps_reward(s
         env = gym.wrappers.TimeLimit(pendulum(), max_episode_steps=steps)
         env = TadpoleVideoReward(env, PROMPT, client, n=n, stride=stride, delivery=delivery)
         env.reset(seed=3)
-        rewards, frames, info, delivered = [], [], {}, []
+        rewards, frames, info, delivered = [], [env.render()], {}, []  # o_0 first
         for t, a in enumerate(actions(steps, scale=0.05)):
             _, reward, terminated, truncated, info = env.step(a)
             rewards.append(reward)
@@ -345,10 +353,11 @@ def test_video_wrapper_streams_each_frame_once_and_delivers_every_steps_reward(s
                 break
         assert truncated and len(rewards) == steps
         per_step = info["text_rewards"]
-        clip = score_clip(
-            client.channel, np.stack(frames), PROMPT, n, stride, seed=frame_seed(0, 0, 0, 0)
+        clip = client.score_clip(
+            np.stack(frames), PROMPT, n, stride, seed=frame_seed(0, 0, 0, 0), **RESET
         )
-        np.testing.assert_allclose(per_step, clip.rewards, rtol=1e-6)
+        offline = clip.rewards if RESET else clip.rewards[1:]  # see RESET
+        np.testing.assert_allclose(per_step, offline, rtol=1e-6)
         np.testing.assert_allclose(sum(rewards), per_step.sum(), rtol=1e-5)
         if delivery == "episode_end":
             assert rewards[:-1] == [0.0] * (steps - 1)

@@ -12,10 +12,19 @@ import numpy as np
 import pytest
 
 from tadpole.client import RewardClient
+from tadpole.protos import video_pb2
 from tadpole.video_client import VideoSession, score_clip
 
 PROMPT = "a person walking"
 TOKEN = "video-Token_7"
+RESET = (
+    {"alignment": "reset"}
+    if "alignment" in video_pb2.ScoreClipRequest.DESCRIPTOR.fields_by_name
+    else {}
+)
+"""ScoreClip in the authors' alignment (o_0 first), as TadpoleVideoReward streams by default.
+Without the field, ScoreClip labels the same windows "step" (o_0 has its own reward): the
+wrapper's rewards are then those of frames 1..T."""
 
 
 @pytest.fixture(scope="module")
@@ -49,23 +58,25 @@ def clip(t: int = 7, side: int = 16) -> np.ndarray:
 
 
 def test_video_session_and_score_clip_carry_the_clients_token_over_tls(secure, cert):
-    frames = clip()
+    frames = clip()  # o_0, then the frames after 6 steps
     with RewardClient(secure, token=TOKEN, tls=cert[0], timeout_s=30) as client:
-        with client.video_session(PROMPT, 4, 2, seed=11) as session:
+        with client.video_session(PROMPT, 4, 2, seed=11, **RESET) as session:
             finals = [f for frame in frames for f in session.send(frame)]
             finals += session.end()
             streamed = session.rewards()
-        offline = client.score_clip(frames, PROMPT, 4, 2, seed=11)
-    assert sorted(k for k, _ in finals) == list(range(len(frames)))  # each step once
-    assert offline.seed == 11 and streamed.shape == (len(frames),)
-    np.testing.assert_allclose(streamed, offline.rewards, rtol=1e-6)
+        offline = client.score_clip(frames, PROMPT, 4, 2, seed=11, **RESET)
+    steps = len(frames) - 1
+    assert sorted(k for k, _ in finals) == list(range(steps))  # each step once
+    assert offline.seed == 11 and streamed.shape == (steps,)
+    expected = offline.rewards if RESET else offline.rewards[1:]  # see RESET
+    np.testing.assert_allclose(streamed, expected, rtol=1e-6)
     # The same through a session that opens its own channel from an address.
-    with VideoSession(secure, PROMPT, 4, 2, seed=11, token=TOKEN, tls=cert[0]) as session:
+    with VideoSession(secure, PROMPT, 4, 2, seed=11, token=TOKEN, tls=cert[0], **RESET) as session:
         for frame in frames:
             session.send(frame)
         session.end()
         np.testing.assert_array_equal(session.rewards(), streamed)
-    alone = score_clip(secure, frames, PROMPT, 4, 2, seed=11, token=TOKEN, tls=cert[0])
+    alone = score_clip(secure, frames, PROMPT, 4, 2, seed=11, token=TOKEN, tls=cert[0], **RESET)
     np.testing.assert_array_equal(alone.rewards, offline.rewards)
 
 
@@ -92,6 +103,25 @@ def test_unknown_video_option_fails_in_the_client(secure, cert):
             client.video_session(PROMPT, 2, 1, colour="red")
 
 
+def test_video_variants_reach_the_server(secure, cert):
+    """The contrastive variant with its negative prompt (in RewardParams) changes the rewards
+    and the same settings stream and score offline alike."""
+    if "params" not in video_pb2.VideoStart.DESCRIPTOR.fields_by_name:
+        pytest.skip("this video.proto has no reward params")
+    frames = clip(5)
+    options = {"variant": "contrastive", "negative_prompt": "a person lying down", **RESET}
+    with RewardClient(secure, token=TOKEN, tls=cert[0], timeout_s=30) as client:
+        with client.video_session(PROMPT, 2, 1, seed=4, **options) as session:
+            for frame in frames:
+                session.send(frame)
+            session.end()
+            streamed = session.rewards()
+        contrastive = client.score_clip(frames, PROMPT, 2, 1, seed=4, **options)
+        paper = client.score_clip(frames, PROMPT, 2, 1, seed=4, **RESET)
+    np.testing.assert_allclose(streamed, contrastive.rewards[-len(streamed) :], rtol=1e-6)
+    assert not np.allclose(contrastive.rewards, paper.rewards)
+
+
 def test_tadpole_video_reward_through_a_token_and_tls_client(secure, cert):
     """The Gymnasium video wrapper on a client with a token over TLS: every step's reward,
     equal to scoring the same frames offline."""
@@ -109,25 +139,26 @@ def test_tadpole_video_reward_through_a_token_and_tls_client(secure, cert):
         action_space = gym.spaces.Discrete(1)
 
         def reset(self, *, seed=None, options=None):
-            self.t = -1
+            self.t = 0
             return 0, {}
 
         def step(self, action):
             self.t += 1
-            return self.t + 1, 1.0, False, self.t + 1 == len(frames), {}
+            return self.t, 1.0, False, self.t + 1 == len(frames), {}
 
         def render(self):
-            return frames[self.t]
+            return frames[self.t]  # o_0 at reset, o_t after step t
 
     with RewardClient(secure, token=TOKEN, tls=cert[0], timeout_s=30) as client:
         env = TadpoleVideoReward(Film(), PROMPT, client, n=4, stride=1, seed=5)
         env.reset()
         total, info = 0.0, {}
-        for _ in frames:
+        for _ in frames[1:]:
             _, reward, _, truncated, info = env.step(0)
             total += float(reward)
         assert truncated
-        offline = client.score_clip(frames, PROMPT, 4, 1, seed=frame_seed(5, 0, 0, 0))
+        offline = client.score_clip(frames, PROMPT, 4, 1, seed=frame_seed(5, 0, 0, 0), **RESET)
         env.close()
-    np.testing.assert_allclose(info["text_rewards"], offline.rewards, rtol=1e-6)
-    np.testing.assert_allclose(total, offline.rewards.sum(), rtol=1e-5)
+    expected = offline.rewards if RESET else offline.rewards[1:]  # see RESET
+    np.testing.assert_allclose(info["text_rewards"], expected, rtol=1e-6)
+    np.testing.assert_allclose(total, expected.sum(), rtol=1e-5)

@@ -124,6 +124,29 @@ class ActorConfig:
         default=None,
         metadata={"help": "bearer token for the reward server (needs a client with auth)"},
     )
+    video: bool = field(
+        default=False,
+        metadata={
+            "help": "Video-TADPoLe: stream each env's frames to a video session (each frame "
+            "sent once); an episode ships once all its rewards are final (needs a server "
+            "with --video-scorer)"
+        },
+    )
+    video_window: int | None = field(
+        default=None,
+        metadata={"help": "with --video: frames per scored window n (unset: the task's n, else 4)"},
+    )
+    video_stride: int | None = field(
+        default=None,
+        metadata={"help": "with --video: frames between windows (unset: the task's, else 1)"},
+    )
+    video_alignment: Literal["reset", "step"] = field(
+        default="reset",
+        metadata={
+            "help": "with --video: reset (the authors' windows, from the reset frame o_0) or "
+            "step (windows from the frame after step 0)"
+        },
+    )
 
     def __post_init__(self) -> None:
         """Refuse settings that cannot work, with a one-line reason (no MuJoCo needed)."""
@@ -161,6 +184,15 @@ class ActorConfig:
             raise ValueError("flush_timeout_s and log_every_s must be >= 0")
         if self.output is not None and self.learner != NO_LEARNER:
             raise ValueError("--output is for --learner none; a learner stores the episodes")
+        for name in ("video_window", "video_stride"):
+            value = getattr(self, name)
+            if value is not None and not self.video:
+                raise ValueError(f"{name} is for --video")
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be at least 1 when set, got {value}")
+        window, stride = self.video_windowing()
+        if self.video and stride > window:
+            raise ValueError(f"video_stride ({stride}) must be at most video_window ({window})")
         if self.camera_list == ():
             raise ValueError(f"cameras must name at least one camera, got {self.cameras!r}")
 
@@ -176,3 +208,12 @@ class ActorConfig:
             return None
         parts = [p.strip() for p in self.cameras.split(",") if p.strip()]
         return tuple(int(p) if p.lstrip("-").isdigit() else p for p in parts)
+
+    def video_windowing(self) -> tuple[int, int]:
+        """(n, stride) of the video windows: the flags, else the paper's for the task."""
+        from tadpole.common.tasks import DEFAULT_VIDEO_WINDOW, video_task
+
+        task = video_task(self.env)
+        window = self.video_window or (task.window if task else DEFAULT_VIDEO_WINDOW)
+        stride = self.video_stride or (task.stride if task else 1)
+        return window, min(stride, window) if self.video_stride is None else stride

@@ -26,605 +26,60 @@ appended to `--output` (a msgpack file, `read_episodes` reads it back).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
 import math
-import os
 import random
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections import deque
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Protocol, TypeVar
+from typing import Any
 
-import grpc
-import msgpack
 import numpy as np
 
 from tadpole.actor.config import ActorConfig
+from tadpole.actor.links import (
+    POLL_S,
+    Actions,
+    ActorError,
+    Backoff,
+    LearnerLink,
+    Policy,
+    RandomPolicy,
+    RewardScorer,
+    Stopped,
+    VideoEpisode,
+    VideoLink,
+    env_seed,
+    reward_client,
+    reward_seed,
+    say,
+    video_seed,
+    wait_future,
+)
+from tadpole.actor.sinks import ActorStats, EpisodeFile, Outbox, read_episodes
+from tadpole.common.episodes import Episode
+from tadpole.common.scoring import FrameScorer
 from tadpole.config import add_arguments, from_args
-from tadpole.episodes import (
-    MAX_EPISODE_BYTES,
-    Episode,
-    EpisodeError,
-    decode_episode,
-    encode_episode,
-)
-from tadpole.protos import learner_pb2, learner_pb2_grpc
-
-T = TypeVar("T")
-
-#: Status codes worth retrying: the peer is down, restarting, overloaded or slow.
-RETRYABLE = frozenset(
-    {
-        grpc.StatusCode.UNAVAILABLE,
-        grpc.StatusCode.DEADLINE_EXCEEDED,
-        grpc.StatusCode.RESOURCE_EXHAUSTED,
-        grpc.StatusCode.ABORTED,
-        grpc.StatusCode.CANCELLED,
-        grpc.StatusCode.UNKNOWN,
-        grpc.StatusCode.INTERNAL,
-    }
-)
-
-_MAX_MESSAGE_BYTES = 64 * 2**20
-_POLL_S = 0.1  # how often a blocked wait looks at the stop flag
-
-
-class Stopped(Exception):
-    """The actor was asked to stop while waiting; whatever was in flight is abandoned."""
-
-
-class ActorError(RuntimeError):
-    """A failure retrying cannot fix (bad settings, a peer that refuses our requests)."""
-
-
-def _say(message: str, *, err: bool = False) -> None:
-    """One line for the person running the actor (progress on stdout, problems on stderr)."""
-    print(f"tadpole actor: {message}", file=sys.stderr if err else sys.stdout, flush=True)
-
-
-# --- seeds ------------------------------------------------------------------------------------
-
-
-def _hash_seed(*parts: object, bits: int) -> int:
-    """A stable `bits`-bit integer from `parts` (the same in every process and platform)."""
-    digest = hashlib.blake2b("/".join(map(str, parts)).encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") >> (64 - bits)
-
-
-def reward_seed(seed: int, actor_id: str, episode: int, step: int, view: int) -> int:
-    """The reward server's noise seed for one frame: fixed by its place in the actor's data."""
-    return _hash_seed("reward", seed, actor_id, episode, step, view, bits=63)
-
-
-def env_seed(seed: int, actor_id: str, env_index: int) -> int:
-    """The seed env `env_index` of this actor is built and first reset with."""
-    return _hash_seed("env", seed, actor_id, env_index, bits=31)
-
-
-# --- retries ----------------------------------------------------------------------------------
-
-
-class Backoff:
-    """Capped exponential backoff with jitter: waits of up to initial * 2^n, at most `maximum`."""
-
-    def __init__(self, initial_s: float, maximum_s: float, rng: random.Random) -> None:
-        self.initial_s = initial_s
-        self.maximum_s = maximum_s
-        self._rng = rng
-        self.failures = 0
-
-    def wait(self, stop: threading.Event) -> None:
-        """Sleeps the next backoff interval ("equal jitter": half fixed, half random)."""
-        cap = min(self.maximum_s, self.initial_s * 2.0 ** min(self.failures, 30))
-        self.failures += 1
-        if stop.wait(cap / 2 + self._rng.uniform(0, cap / 2)):
-            raise Stopped
-
-
-def _wait_future(future: Future[T] | grpc.Future, stop: threading.Event) -> T:
-    """The future's result; Stopped (after cancelling it) if `stop` is set first."""
-    done = threading.Event()
-    future.add_done_callback(lambda _: done.set())
-    while not done.wait(_POLL_S):
-        if stop.is_set():
-            future.cancel()
-            raise Stopped
-    return future.result()
-
-
-def _describe(error: grpc.RpcError) -> str:
-    """'CODE: details' of a failed call, on one line."""
-    code = error.code()
-    details = " ".join(str(error.details() or "").split())
-    return f"{code.name if code else 'UNKNOWN'}: {details}"
-
-
-class _Retrier:
-    """Runs one kind of call until it succeeds, retrying RETRYABLE failures with backoff.
-
-    Says once when a peer becomes unreachable and once when it is back, not on every attempt.
-    """
-
-    def __init__(self, peer: str, config: ActorConfig, rng: random.Random) -> None:
-        self.peer = peer
-        self._config = config
-        self._rng = rng
-        self.failures = 0  # failed attempts, over the actor's life
-        self.last_error = ""
-
-    def call(
-        self,
-        what: str,
-        attempt: Callable[[], T],
-        stop: threading.Event,
-        on_failure: Callable[[], None] | None = None,
-    ) -> T:
-        """attempt() until it returns; ActorError for a non-retryable status; Stopped on stop."""
-        backoff = Backoff(self._config.backoff_initial_s, self._config.backoff_max_s, self._rng)
-        failing_since = 0.0
-        while True:
-            if stop.is_set():
-                raise Stopped
-            started = time.monotonic()
-            try:
-                result = attempt()
-            except grpc.RpcError as e:
-                if e.code() not in RETRYABLE:
-                    raise ActorError(f"{what} on {self.peer} failed: {_describe(e)}") from None
-                self.failures += 1
-                self.last_error = f"{what}: {_describe(e)}"
-                if backoff.failures == 0:
-                    failing_since = started
-                    _say(f"{self.peer}: {self.last_error}; retrying with backoff", err=True)
-                if on_failure is not None:
-                    on_failure()
-                backoff.wait(stop)
-                continue
-            if backoff.failures:
-                waited = time.monotonic() - failing_since
-                _say(
-                    f"{self.peer}: {what} works again after {backoff.failures} failed tries "
-                    f"({waited:.1f} s)",
-                    err=True,
-                )
-            return result
-
-
-# --- the reward server --------------------------------------------------------------------------
-
-
-class RewardScorer:
-    """The reward server, through `tadpole.client.RewardClient`, with the actor's retries.
-
-    Requests run on one worker thread, in order, so the actor can step its envs while the
-    server scores the previous step (`submit`). After a failure the client is rebuilt: a fresh
-    channel connects at once, so the actor's own capped backoff (not gRPC's reconnect backoff,
-    which grows to minutes) sets the pace.
-    """
-
-    def __init__(self, config: ActorConfig, rng: random.Random) -> None:
-        self._config = config
-        self._addresses = [a.strip() for a in config.reward_server.split(",") if a.strip()]
-        self._retrier = _Retrier(f"reward server {config.reward_server}", config, rng)
-        self._lock = threading.Lock()  # guards the client swap against close()
-        self._closed = False
-        self._client = self._connect()
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="tadpole-score")
-
-    @property
-    def failures(self) -> int:
-        """Failed reward requests so far (each was retried)."""
-        return self._retrier.failures
-
-    def _connect(self) -> Any:
-        """A new RewardClient for the configured addresses."""
-        from tadpole.client import RewardClient
-
-        kwargs: dict[str, Any] = {"timeout_s": self._config.reward_timeout_s}
-        if self._config.reward_token is not None:
-            kwargs["token"] = self._config.reward_token
-        try:
-            return RewardClient(self._addresses, **kwargs)
-        except TypeError as e:
-            raise ActorError(f"this tadpole.client cannot take a reward token: {e}") from None
-        except ValueError as e:  # a malformed address list or token
-            raise ActorError(f"reward server {self._config.reward_server}: {e}") from None
-
-    def _reconnect(self) -> None:
-        """Drops the channel (cancelling anything on it) and opens a fresh one."""
-        with self._lock:
-            if not self._closed:
-                self._client.close()
-                self._client = self._connect()
-
-    def submit(
-        self, frames: np.ndarray, prompt: str, seeds: Sequence[int], stop: threading.Event
-    ) -> Future[np.ndarray]:
-        """Scores (N, H, W, 3) frames in the background: a future of (N,) float32 rewards.
-
-        A failed request is retried with the same seeds until it succeeds or `stop` is set.
-        """
-        return self._pool.submit(self._score, frames, prompt, [int(s) for s in seeds], stop)
-
-    def score(
-        self, frames: np.ndarray, prompt: str, seeds: Sequence[int], stop: threading.Event
-    ) -> np.ndarray:
-        """`submit` and wait: (N,) float32 rewards."""
-        return _wait_future(self.submit(frames, prompt, seeds, stop), stop)
-
-    def _score(
-        self, frames: np.ndarray, prompt: str, seeds: list[int], stop: threading.Event
-    ) -> np.ndarray:
-        """One Score request, retried; checks that the answer fits the request."""
-
-        def attempt() -> np.ndarray:
-            result = self._client.score(frames, prompt, seeds)
-            rewards = np.asarray(result.rewards, dtype=np.float32)
-            if rewards.shape != (len(frames),) or [int(s) for s in result.seeds] != seeds:
-                raise ActorError(
-                    f"reward server answered {rewards.shape[0]} rewards (or other seeds) "
-                    f"for {len(frames)} frames"
-                )
-            if not np.isfinite(rewards).all():
-                raise ActorError(f"reward server returned non-finite rewards: {rewards}")
-            return rewards
-
-        return self._retrier.call("Score", attempt, stop, on_failure=self._reconnect)
-
-    def close(self) -> None:
-        """Closes the channel (cancelling a request in flight) and the worker thread."""
-        with self._lock:
-            self._closed = True
-            self._client.close()
-        self._pool.shutdown(wait=False, cancel_futures=True)
-
-
-# --- actions: the learner, or a local random policy ------------------------------------------
-
-
-@dataclass(frozen=True)
-class Actions:
-    """One Act answer: (N, action_dim) float32 actions in [-1, 1]."""
-
-    actions: np.ndarray
-    random: bool  # uniform random seed-phase actions, not plans
-    weights_version: int
-
-
-class Policy(Protocol):
-    """Where actions come from: the learner over gRPC, or uniform random here."""
-
-    def act(
-        self,
-        states: np.ndarray,
-        env_ids: Sequence[int],
-        first: Sequence[bool],
-        *,
-        explore: bool,
-        eval: bool,
-        stop: threading.Event,
-    ) -> Actions:
-        """Actions for (N, obs_dim) float32 states, one row per env in `env_ids`."""
-        ...
-
-
-class RandomPolicy:
-    """`--learner none`: uniform random actions in [-1, 1] (eval episodes too: no policy)."""
-
-    def __init__(self, action_dim: int, seed: int) -> None:
-        self.action_dim = action_dim
-        self._rng = np.random.default_rng(seed)
-
-    def act(
-        self,
-        states: np.ndarray,
-        env_ids: Sequence[int],
-        first: Sequence[bool],
-        *,
-        explore: bool,
-        eval: bool,
-        stop: threading.Event,
-    ) -> Actions:
-        """Uniform random actions, one row per state."""
-        shape = (states.shape[0], self.action_dim)
-        return Actions(self._rng.uniform(-1.0, 1.0, shape).astype(np.float32), True, 0)
-
-
-class LearnerLink:
-    """The learner's `tadpole.v1.LearnerService`: Act, PutEpisode and GetInfo with retries.
-
-    Calls do not wait for a connection (they fail fast while the learner is down, and the
-    retry loop backs off); gRPC's own reconnect backoff is capped at `backoff_max_s`.
-    """
-
-    def __init__(self, config: ActorConfig, action_dim: int, rng: random.Random) -> None:
-        self._config = config
-        self.action_dim = action_dim
-        self.address = config.learner
-        max_backoff_ms = int(config.backoff_max_s * 1000)
-        self._channel = grpc.insecure_channel(
-            config.learner,
-            options=[
-                ("grpc.max_send_message_length", _MAX_MESSAGE_BYTES),
-                ("grpc.max_receive_message_length", _MAX_MESSAGE_BYTES),
-                ("grpc.initial_reconnect_backoff_ms", min(1000, max_backoff_ms)),
-                ("grpc.min_reconnect_backoff_ms", min(1000, max_backoff_ms)),
-                ("grpc.max_reconnect_backoff_ms", max_backoff_ms),
-            ],
-        )
-        self._stub = learner_pb2_grpc.LearnerServiceStub(self._channel)
-        self.act_retries = _Retrier(f"learner {config.learner}", config, rng)
-        self.put_retries = _Retrier(f"learner {config.learner}", config, rng)
-
-    def _unary(self, method: Any, request: Any, stop: threading.Event) -> Any:
-        """One call with the learner deadline that gives up when `stop` is set."""
-        future = method.future(request, timeout=self._config.learner_timeout_s)
-        return _wait_future(future, stop)
-
-    def info(self, stop: threading.Event) -> learner_pb2.LearnerInfo:
-        """The learner's task, sizes and limits (waits for the learner to come up)."""
-        request = learner_pb2.LearnerInfoRequest()
-        return self.act_retries.call(
-            "GetInfo", lambda: self._unary(self._stub.GetInfo, request, stop), stop
-        )
-
-    def act(
-        self,
-        states: np.ndarray,
-        env_ids: Sequence[int],
-        first: Sequence[bool],
-        *,
-        explore: bool,
-        eval: bool,
-        stop: threading.Event,
-    ) -> Actions:
-        """Asks the learner for one action per state (one request for all of them)."""
-        request = learner_pb2.ActRequest(
-            actor_id=self._config.actor_id,
-            states=np.ascontiguousarray(states, dtype="<f4").tobytes(),
-            shape=list(states.shape),
-            env_ids=[int(i) for i in env_ids],
-            first=[bool(f) for f in first],
-            explore=explore,
-            eval=eval,
-        )
-        response = self.act_retries.call(
-            "Act", lambda: self._unary(self._stub.Act, request, stop), stop
-        )
-        return self._actions(response, states.shape[0])
-
-    def _actions(self, response: learner_pb2.ActResponse, n: int) -> Actions:
-        """Checks an ActResponse against what was asked; ActorError if it does not fit."""
-        want = (n, self.action_dim)
-        if tuple(response.shape) != want or len(response.actions) != n * self.action_dim * 4:
-            raise ActorError(
-                f"learner answered actions of shape {list(response.shape)} "
-                f"({len(response.actions)} bytes) for {want}"
-            )
-        actions = np.frombuffer(response.actions, dtype="<f4").astype(np.float32).reshape(want)
-        if not np.isfinite(actions).all():
-            raise ActorError("learner answered non-finite actions")
-        return Actions(actions, bool(response.random), int(response.weights_version))
-
-    def put(
-        self, episode: Episode, payload: bytes, stop: threading.Event
-    ) -> learner_pb2.EpisodeAck:
-        """Uploads one episode until the learner acknowledges it (a resend is harmless)."""
-        request = learner_pb2.Episode(
-            actor_id=episode.actor_id, episode=episode.episode, payload=payload
-        )
-
-        attempts = 0
-
-        def attempt() -> learner_pb2.EpisodeAck:
-            nonlocal attempts
-            attempts += 1
-            ack = self._unary(self._stub.PutEpisode, request, stop)
-            if ack.actor_id != episode.actor_id or ack.episode != episode.episode:
-                raise ActorError(
-                    f"learner acknowledged ({ack.actor_id!r}, {ack.episode}) for "
-                    f"({episode.actor_id!r}, {episode.episode})"
-                )
-            if ack.duplicate and attempts == 1:  # not our resend: an earlier actor's episode
-                raise ActorError(
-                    f"the learner already has episode {episode.episode} of "
-                    f"{episode.actor_id!r} from before this actor started; a restarted actor "
-                    "needs a new --actor-id or a --first-episode past its last episode"
-                )
-            return ack
-
-        return self.put_retries.call("PutEpisode", attempt, stop)
-
-    def close(self) -> None:
-        """Closes the channel."""
-        self._channel.close()
-
-
-# --- where episodes go ------------------------------------------------------------------------
-
-
-@dataclass
-class ActorStats:
-    """Counters, read by the progress line and by tests."""
-
-    env_steps: int = 0  # agent steps, summed over envs
-    episodes: int = 0  # complete episodes handed to the outbox / file
-    delivered: int = 0  # acknowledged by the learner (or written to the file)
-    duplicates: int = 0  # of those, acks that said the learner already had it
-    eval_episodes: int = 0
-    random_steps: int = 0  # env steps whose actions were seed-phase random
-    rounds: int = 0
-    dropped_rounds: int = 0  # rounds abandoned at shutdown (never sent)
-    paused: bool = False  # waiting for acknowledgements before the next round
-    pause_reason: str = ""
-    paused_s: float = 0.0
-    text_reward_sum: float = 0.0  # over all steps, for the mean on progress lines
-    last_gt_return: float = math.nan  # mean over the last round's episodes
-    last_eval_video: str = ""
-    learner_env_steps: int = 0  # from the last EpisodeAck
-
-
-class Outbox:
-    """Complete episodes waiting for the learner's acknowledgement, sent in order by a thread.
-
-    An episode leaves only when its EpisodeAck arrives, so a learner restart costs a resend,
-    never an episode. `request_eval` on an ack is remembered for the next round.
-    """
-
-    def __init__(self, link: LearnerLink, stats: ActorStats, capacity: int) -> None:
-        self.link = link
-        self._stats = stats
-        self.capacity = capacity
-        self._pending: deque[tuple[Episode, bytes]] = deque()
-        self._cond = threading.Condition()
-        self._stop = threading.Event()  # set once the flush is over
-        self.eval_requested = threading.Event()
-        self.failure: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="tadpole-outbox", daemon=True)
-        self._thread.start()
-
-    def __len__(self) -> int:
-        """Episodes not yet acknowledged (the one being sent included)."""
-        with self._cond:
-            return len(self._pending)
-
-    def put(self, episode: Episode) -> None:
-        """Queues a complete episode for sending."""
-        payload = encode_episode(episode)
-        with self._cond:
-            self._pending.append((episode, payload))
-            self._cond.notify_all()
-
-    def has_room(self, n: int) -> bool:
-        """True when n more episodes fit in the backlog."""
-        with self._cond:
-            return len(self._pending) + n <= self.capacity
-
-    def wait(self, timeout: float) -> None:
-        """Sleeps until an acknowledgement arrives (or `timeout`)."""
-        with self._cond:
-            self._cond.wait(timeout)
-
-    def check(self) -> None:
-        """Raises the sender's fatal error, if it had one."""
-        if self.failure is not None:
-            raise ActorError(str(self.failure))
-
-    def _run(self) -> None:
-        """Sends the oldest pending episode until acknowledged, then the next."""
-        while True:
-            with self._cond:
-                while not self._pending and not self._stop.is_set():
-                    self._cond.wait()
-                if self._stop.is_set():
-                    return
-                episode, payload = self._pending[0]
-            try:
-                ack = self.link.put(episode, payload, self._stop)
-            except Stopped:
-                return
-            except BaseException as e:  # fatal: the actor stops (see check())
-                self.failure = e
-                with self._cond:
-                    self._cond.notify_all()
-                return
-            with self._cond:
-                self._pending.popleft()
-                self._stats.delivered += 1
-                self._stats.duplicates += int(ack.duplicate)
-                self._stats.learner_env_steps = int(ack.env_steps)
-                if ack.request_eval:
-                    self.eval_requested.set()
-                self._cond.notify_all()
-
-    def flush(self, timeout_s: float) -> int:
-        """Waits up to `timeout_s` for every episode to be acknowledged; returns how many were
-        not. The sender stops either way."""
-        until = time.monotonic() + timeout_s
-        with self._cond:
-            while self._pending and self.failure is None:
-                left = until - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(min(left, _POLL_S))
-            remaining = len(self._pending)
-            self._stop.set()
-            self._cond.notify_all()
-        self._thread.join(timeout=5.0)
-        return remaining
-
-
-class EpisodeFile:
-    """`--learner none --output FILE`: episodes appended to a local file, each as soon as it is
-    complete. The file is a msgpack stream of bin objects, each one `encode_episode` document."""
-
-    def __init__(self, path: str | Path | None, stats: ActorStats) -> None:
-        self.path = None if path is None else Path(path)
-        self._stats = stats
-        self._file: BinaryIO | None = None
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "ab")  # noqa: SIM115 (closed in close())
-        self.eval_requested = threading.Event()  # never set: there is no learner to ask
-
-    def __len__(self) -> int:
-        return 0
-
-    def put(self, episode: Episode) -> None:
-        """Appends one episode (flushed to the OS at once, whole or not at all on the reader's
-        side: a torn tail is detected by read_episodes)."""
-        if self._file is not None:
-            self._file.write(msgpack.packb(encode_episode(episode), use_bin_type=True))
-            self._file.flush()
-        self._stats.delivered += 1
-
-    def has_room(self, n: int) -> bool:
-        return True
-
-    def wait(self, timeout: float) -> None:
-        time.sleep(timeout)
-
-    def check(self) -> None:
-        return None
-
-    def flush(self, timeout_s: float) -> int:
-        """Closes the file; nothing is ever left unwritten."""
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-        return 0
-
-
-def read_episodes(path: str | Path) -> Iterator[Episode]:
-    """The episodes of an `--output` file, in order; EpisodeError names a damaged record."""
-    with open(path, "rb") as f:
-        unpacker = msgpack.Unpacker(
-            f, max_bin_len=MAX_EPISODE_BYTES, max_str_len=0, max_array_len=0, max_map_len=0
-        )
-        index = 0
-        while True:
-            try:
-                record = unpacker.unpack()
-            except msgpack.OutOfData:
-                if unpacker.tell() != os.fstat(f.fileno()).st_size:
-                    raise EpisodeError(
-                        f"{path}: record {index} is cut short (a torn write?)"
-                    ) from None
-                return
-            except Exception as e:  # a torn or foreign record
-                raise EpisodeError(f"{path}: record {index}: {type(e).__name__}: {e}") from None
-            if not isinstance(record, bytes):
-                raise EpisodeError(f"{path}: record {index} is not an episode document")
-            yield decode_episode(record)
-            index += 1
+from tadpole.protos import learner_pb2
+
+__all__ = [
+    "Actor",
+    "ActorError",
+    "Backoff",
+    "Stopped",
+    "build_parser",
+    "env_seed",
+    "main",
+    "read_episodes",
+    "reward_seed",
+    "run",
+    "video_seed",
+]
 
 
 # --- the actor ----------------------------------------------------------------------------------
@@ -637,14 +92,13 @@ class _Trace:
     episode: int
     obs: list[np.ndarray]
     action: list[np.ndarray] = field(default_factory=list)
-    text_reward: list[float] = field(default_factory=list)
-    reward: list[float] = field(default_factory=list)
     gt_reward: list[float] = field(default_factory=list)
     success: list[bool] = field(default_factory=list)
     view_rewards: list[np.ndarray] = field(default_factory=list)
     random_steps: int = 0
     weights_version: int = 0
     done: bool = False
+    video: VideoEpisode | None = None  # --video: the episode's streaming session
 
 
 @dataclass(frozen=True)
@@ -654,17 +108,23 @@ class _Step:
     active: list[int]  # the envs that stepped
     actions: Actions
     infos: list[dict[str, Any]]
-    rewards: Future[np.ndarray]  # (A * V,) float32
+    rewards: Future[np.ndarray] | None  # (A * V,) float32; None with --video
 
 
 class Actor:
     """One actor process's work; `run()` once (it owns its envs and connections for that long)."""
 
-    def __init__(self, config: ActorConfig) -> None:
-        """Builds the K envs (ValueError for an unknown task, camera or size)."""
+    def __init__(self, config: ActorConfig, scorer: FrameScorer | None = None) -> None:
+        """Builds the K envs (ValueError for an unknown task, camera or size).
+
+        `scorer`: where rewards come from (default: a `RewardClient` for `reward_server`);
+        an in-process `tadpole.common.scoring.InProcessScorer` needs no server. With
+        `--video` it must also offer `video_session` (as `RewardClient` does).
+        """
         from tadpole.actor.envs import make_env
 
         self.config = config
+        self._given_scorer = scorer
         self.stats = ActorStats()
         self._rng = random.Random(env_seed(config.seed, config.actor_id, -1))
         self.envs = []
@@ -687,6 +147,12 @@ class Actor:
         self.obs_dim = int(env.observation_space.shape[0])
         self.action_dim = int(env.action_space.shape[0])
         self.views = len(env.cameras)
+        if config.video and self.views != 1:
+            self._close_envs()
+            raise ValueError(
+                f"--video scores one camera per env; --cameras gives {self.views} views"
+            )
+        self.video_window, self.video_stride = config.video_windowing()
         self.episode_steps = min(env.max_episode_steps, config.max_steps or env.max_episode_steps)
         self.prompt = config.prompt or env.default_prompt
         self.next_episode = config.first_episode
@@ -694,7 +160,7 @@ class Actor:
             env_seed(config.seed, config.actor_id, i) for i in range(len(self.envs))
         ]
         self._done = threading.Event()
-        self.scorer: RewardScorer | None = None  # while running
+        self.scorer: RewardScorer | VideoLink | None = None  # while running
         self.link: LearnerLink | None = None  # while running, unless --learner none
         self._sink: Outbox | EpisodeFile | None = None
         self._flushed = False
@@ -708,7 +174,7 @@ class Actor:
                 self.action_dim, env_seed(self.config.seed, self.config.actor_id, -2)
             )
             where = self.config.output or "nowhere (no --output)"
-            _say(f"no learner: uniform random actions; episodes go to {where}")
+            say(f"no learner: uniform random actions; episodes go to {where}")
             return policy, EpisodeFile(self.config.output, self.stats)
         link = LearnerLink(self.config, self.action_dim, self._rng)
         self.link = link
@@ -734,7 +200,7 @@ class Actor:
         if c.prompt is None and info.prompt:
             self.prompt = info.prompt
         elif c.prompt is not None and info.prompt and info.prompt != c.prompt:
-            _say(f"prompt {c.prompt!r} differs from {where}'s {info.prompt!r}", err=True)
+            say(f"prompt {c.prompt!r} differs from {where}'s {info.prompt!r}", err=True)
 
     # --- the loop ---
 
@@ -742,15 +208,31 @@ class Actor:
         """Runs until `episodes` are done or `stop` is set; 0, or 1 after a fatal error."""
         stop = stop or threading.Event()
         c = self.config
-        scorer: RewardScorer | None = None
+        scorer: RewardScorer | VideoLink | None = None
         sink: Outbox | EpisodeFile | None = None
         reporter = threading.Thread(target=self._report, name="tadpole-progress", daemon=True)
         try:
-            scorer = self.scorer = RewardScorer(c, self._rng)
-            policy, sink = self._connect(stop)
-            _say(
+            client: Any = self._given_scorer
+            owned = client is None
+            if client is None:
+                client = reward_client(c)
+            policy, sink = self._connect(stop)  # the learner may set the prompt
+            close = client.close if owned else None
+            if c.video:
+                if not hasattr(client, "video_session"):
+                    raise ActorError("--video needs a scorer with video_session()")
+                scorer = VideoLink(
+                    c, self._rng, client, self.prompt, self.video_window, self.video_stride,
+                    alignment=c.video_alignment, close=close,
+                )  # fmt: skip
+                rewards = f"video windows n={self.video_window} stride={self.video_stride}"
+            else:
+                scorer = RewardScorer(c, self._rng, client, close=close)
+                rewards = f"{self.views} view(s)"
+            self.scorer = scorer
+            say(
                 f"{c.actor_id}: {c.num_envs} x {c.env}, prompt {self.prompt!r}, "
-                f"{self.episode_steps} steps per episode, {self.views} view(s), reward server "
+                f"{self.episode_steps} steps per episode, {rewards}, reward server "
                 f"{c.reward_server}, learner {c.learner}"
             )
             self._sink = sink
@@ -777,7 +259,7 @@ class Actor:
                 self._flush(sink)
             return 0
         except ActorError as e:
-            _say(f"error: {e}", err=True)
+            say(f"error: {e}", err=True)
             return 1
         finally:
             self._done.set()
@@ -804,17 +286,17 @@ class Actor:
         if isinstance(sink, Outbox) and sink.link.put_retries.last_error:
             self.stats.pause_reason += f"; last learner error: {sink.link.put_retries.last_error}"
         self.stats.paused = True
-        _say(f"paused: {self.stats.pause_reason}", err=True)
+        say(f"paused: {self.stats.pause_reason}", err=True)
         try:
             while not sink.has_room(n):
                 sink.check()
                 if stop.is_set():
                     raise Stopped
-                sink.wait(_POLL_S)
+                sink.wait(POLL_S)
         finally:
             self.stats.paused = False
             self.stats.paused_s += time.monotonic() - started
-        _say(f"resumed after {time.monotonic() - started:.1f} s paused", err=True)
+        say(f"resumed after {time.monotonic() - started:.1f} s paused", err=True)
 
     def _reset(self, i: int) -> np.ndarray:
         """Starts env i's next episode (its first reset uses the env's seed)."""
@@ -827,13 +309,36 @@ class Actor:
         n: int,
         evaluate: bool,
         policy: Policy,
-        scorer: RewardScorer,
+        scorer: RewardScorer | VideoLink,
         sink: Outbox | EpisodeFile,
         stop: threading.Event,
     ) -> tuple[list[_Trace], list[np.ndarray]]:
         """Runs one episode in each of the first n envs, in lockstep; Stopped drops it whole."""
         traces = [_Trace(self.next_episode + i, [self._reset(i)]) for i in range(n)]
         self.next_episode += n
+        if isinstance(scorer, VideoLink):
+            for i, t in enumerate(traces):
+                seed = video_seed(self.config.seed, self.config.actor_id, t.episode)
+                reset_frame = self.envs[i].render_views()[0]  # (H, W, 3): o_0
+                t.video = scorer.episode(t.episode, seed, self.episode_steps, reset_frame)
+        try:
+            return self._steps(n, evaluate, policy, scorer, sink, traces, stop)
+        finally:
+            for t in traces:
+                if t.video is not None:
+                    t.video.close()
+
+    def _steps(
+        self,
+        n: int,
+        evaluate: bool,
+        policy: Policy,
+        scorer: RewardScorer | VideoLink,
+        sink: Outbox | EpisodeFile,
+        traces: list[_Trace],
+        stop: threading.Event,
+    ) -> tuple[list[_Trace], list[np.ndarray]]:
+        """The lockstep loop of one round: act, step, render, score; then the rewards."""
         video = evaluate and bool(self.config.eval_dir)
         frames = [self.envs[0].render_views()[0]] if video else []
         pending: _Step | None = None
@@ -860,13 +365,20 @@ class Actor:
                 traces[i].done = terminated or truncated or step + 1 >= self.episode_steps
                 infos.append(info)
                 views.append(self.envs[i].render_views())  # (V, H, W, 3)
-            batch = np.concatenate(views)  # (A * V, H, W, 3)
-            seeds = [
-                reward_seed(self.config.seed, self.config.actor_id, traces[i].episode, step, v)
-                for i in active
-                for v in range(self.views)
-            ]
-            scored = scorer.submit(batch, self.prompt, seeds, stop)
+            scored: Future[np.ndarray] | None = None
+            if isinstance(scorer, VideoLink):  # each frame streamed once, rewards come later
+                for row, i in enumerate(active):
+                    stream = traces[i].video
+                    assert stream is not None
+                    stream.send(views[row][0])
+            else:
+                batch = np.concatenate(views)  # (A * V, H, W, 3)
+                seeds = [
+                    reward_seed(self.config.seed, self.config.actor_id, traces[i].episode, step, v)
+                    for i in active
+                    for v in range(self.views)
+                ]
+                scored = scorer.submit(batch, self.prompt, seeds, stop)
             if pending is not None:  # the previous step was scored while these envs stepped
                 self._settle(pending, traces, stop)
             pending = _Step(active, out, infos, scored)
@@ -876,36 +388,52 @@ class Actor:
             self.stats.random_steps += len(active) * int(out.random)
         if pending is not None:
             self._settle(pending, traces, stop)
+        for t in traces:  # --video: end each session; every step's reward is final then
+            if t.video is not None:
+                rewards = t.video.finish(stop)  # (T,)
+                t.view_rewards = [rewards[k : k + 1] for k in range(len(rewards))]  # (1,) each
+                self.stats.text_reward_sum += float(rewards.sum())
+                self.stats.video_replays += t.video.replays
         return traces, frames
 
     def _settle(self, step: _Step, traces: list[_Trace], stop: threading.Event) -> None:
-        """Waits for a step's rewards, then appends its transitions to the envs' episodes."""
-        rewards: np.ndarray = _wait_future(step.rewards, stop)
-        rewards = rewards.reshape(len(step.active), self.views)  # (A, V)
+        """Waits for a step's rewards (image), then appends its transitions to the episodes.
+        With --video the rewards are filled in when the episode's session ends."""
+        rewards: np.ndarray | None = None
+        if step.rewards is not None:
+            rewards = wait_future(step.rewards, stop).reshape(len(step.active), self.views)
         for row, i in enumerate(step.active):
-            self._record(traces[i], step.actions, row, rewards[row], step.infos[row])
+            view_rewards = None if rewards is None else rewards[row]  # (V,)
+            self._record(traces[i], step.actions, row, view_rewards, step.infos[row])
 
     def _record(
-        self, trace: _Trace, out: Actions, row: int, view_rewards: np.ndarray, info: dict
+        self, trace: _Trace, out: Actions, row: int, view_rewards: np.ndarray | None, info: dict
     ) -> None:
-        """Appends one transition to an env's episode."""
-        from tadpole.actor.envs import step_reward
-
-        text = float(view_rewards.mean())
+        """Appends one transition to an env's episode (its rewards too, when known)."""
         success = bool(info.get("success", 0.0))
         trace.action.append(out.actions[row])
-        trace.view_rewards.append(view_rewards)
-        trace.text_reward.append(text)
-        trace.reward.append(step_reward(text, success, self.envs[0].success_bonus))
+        if view_rewards is not None:
+            trace.view_rewards.append(view_rewards)
+            self.stats.text_reward_sum += float(view_rewards.mean())
         trace.gt_reward.append(float(info["gt_reward"]))
         trace.success.append(success)
         trace.random_steps += int(out.random)
         trace.weights_version = out.weights_version
-        self.stats.text_reward_sum += text
 
     def _episode(self, env_index: int, trace: _Trace, evaluate: bool) -> Episode:
-        """A finished trace as an Episode."""
+        """A finished trace (every reward final) as an Episode."""
+        from tadpole.actor.envs import step_reward
+
         f32 = np.float32
+        view_rewards = np.stack(trace.view_rewards).astype(f32)  # (T, V)
+        if len(view_rewards) != len(trace.action):
+            raise ActorError(
+                f"episode {trace.episode}: {len(view_rewards)} rewards for "
+                f"{len(trace.action)} steps"
+            )
+        text = view_rewards.mean(axis=1)  # (T,)
+        bonus = self.envs[0].success_bonus
+        reward = [step_reward(float(x), s, bonus) for x, s in zip(text, trace.success, strict=True)]
         return Episode(
             actor_id=self.config.actor_id,
             episode=trace.episode,
@@ -913,11 +441,11 @@ class Actor:
             prompt=self.prompt,
             obs=np.stack(trace.obs).astype(f32),
             action=np.stack(trace.action).astype(f32),
-            reward=np.asarray(trace.reward, f32),
-            text_reward=np.asarray(trace.text_reward, f32),
+            reward=np.asarray(reward, f32),
+            text_reward=text,
             gt_reward=np.asarray(trace.gt_reward, f32),
             success=np.asarray(trace.success, np.bool_),
-            view_rewards=np.stack(trace.view_rewards).astype(f32),
+            view_rewards=view_rewards,
             eval=evaluate,
             seed=env_seed(self.config.seed, self.config.actor_id, env_index),
             env_index=env_index,
@@ -959,14 +487,14 @@ class Actor:
             try:
                 path = write_mp4(Path(self.config.eval_dir) / name, np.stack(frames), fps)
             except (OSError, RuntimeError, subprocess.TimeoutExpired) as e:
-                _say(f"could not write the eval video {name}: {e}", err=True)
+                say(f"could not write the eval video {name}: {e}", err=True)
             else:
                 self.stats.last_eval_video = str(path)
                 where = f"; video {path}"
         first, last = episodes[0].episode, episodes[-1].episode
         which = f"episode {first}" if first == last else f"episodes {first}-{last}"
         spread = f" (min {min(gt):.2f}, max {max(gt):.2f})" if len(gt) > 1 else ""
-        _say(
+        say(
             f"eval {which}: gt return {np.mean(gt):.2f}{spread}, success "
             f"{success}/{len(episodes)}, text return {text:.2f}{where}"
         )
@@ -999,34 +527,34 @@ class Actor:
             )
             if s.paused:
                 line += f"; PAUSED: {s.pause_reason}"
-            _say(line)
+            say(line)
             last_t, last_steps, last_text = now, steps, text
 
     def _flush(self, sink: Outbox | EpisodeFile) -> None:
         """Waits up to `flush_timeout_s` for the learner to acknowledge what is pending."""
         waiting = len(sink)
         if waiting:
-            _say(
-                f"waiting up to {self.config.flush_timeout_s:g} s for {waiting} acknowledgement(s)"
-            )
+            say(f"waiting up to {self.config.flush_timeout_s:g} s for {waiting} acknowledgement(s)")
         left = sink.flush(self.config.flush_timeout_s)
         self._flushed = True
         if left:
-            _say(f"{left} episode(s) were not acknowledged before shutdown", err=True)
+            say(f"{left} episode(s) were not acknowledged before shutdown", err=True)
 
-    def _shutdown(self, sink: Outbox | EpisodeFile | None, scorer: RewardScorer | None) -> None:
+    def _shutdown(
+        self, sink: Outbox | EpisodeFile | None, scorer: RewardScorer | VideoLink | None
+    ) -> None:
         """Stops the sender (after a fatal error: without waiting), closes connections, envs."""
         if sink is not None:
             left = sink.flush(0.0)
             if left and not self._flushed:
-                _say(f"{left} episode(s) were not acknowledged before shutdown", err=True)
+                say(f"{left} episode(s) were not acknowledged before shutdown", err=True)
         if scorer is not None:
             scorer.close()
         if self.link is not None:
             self.link.close()
         self._close_envs()
         s = self.stats
-        _say(f"stopped: {s.env_steps} env steps, {s.episodes} episodes, {s.delivered} delivered")
+        say(f"stopped: {s.env_steps} env steps, {s.episodes} episodes, {s.delivered} delivered")
 
     def _close_envs(self) -> None:
         for env in self.envs:
@@ -1040,7 +568,7 @@ def run(config: ActorConfig, stop: threading.Event | None = None) -> int:
     try:
         actor = Actor(config)
     except ValueError as e:
-        _say(str(e), err=True)
+        say(str(e), err=True)
         return 2
     return actor.run(stop)
 
@@ -1057,12 +585,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     try:
         config = from_args(ActorConfig, args)
     except ValueError as e:
-        _say(str(e), err=True)
+        say(str(e), err=True)
         return 2
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
-        _say(
+        say(
             f"{signal.Signals(signum).name}: finishing (the round in flight is dropped); "
             "signal again to quit at once"
         )
