@@ -1,0 +1,132 @@
+"""Every example in README.md runs, as written, and prints what the README shows.
+
+An example is the fenced block after a `<!-- example: NAME -->` comment; what it prints is the
+next ```text block (before the next example or heading). The examples that call a server run
+against one `tadpole serve --scorer mock --video-scorer mock` with the README's token; its
+ports (50611, 8611 in the README) are swapped for free ones. `run-*` examples are whole jobs:
+each line the README shows must be among the lines the job prints.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+TOKEN = "my-secret-token"
+GRPC, HTTP = "127.0.0.1:50611", "127.0.0.1:8611"
+
+_EXAMPLE = re.compile(
+    r"<!-- example: (?P<name>[\w-]+) -->\n```(?P<lang>\w+)\n(?P<code>.*?)\n```\n", re.S
+)
+_OUTPUT = re.compile(r"```text\n(?P<out>.*?)\n```\n", re.S)
+
+
+def examples() -> dict[str, tuple[str, str, str | None]]:
+    """NAME -> (language, code, expected output or None)."""
+    text = README.read_text()
+    found = {}
+    for m in _EXAMPLE.finditer(text.replace("\r\n", "\n")):
+        if m.group("code").count("```"):  # the lazy match ran into a later block
+            raise AssertionError(f"example {m.group('name')} is not one fenced block")
+        rest = text[m.end() :]
+        stop = min(
+            (i for i in (rest.find("<!-- example:"), rest.find("\n## ")) if i >= 0),
+            default=len(rest),
+        )
+        out = _OUTPUT.search(rest[:stop])
+        found[m.group("name")] = (m.group("lang"), m.group("code"), out and out.group("out"))
+    return found
+
+
+def _find(name: str) -> tuple[str, str, str | None]:
+    return examples()[name]
+
+
+def test_the_readme_names_its_examples():
+    assert {"score-cli", "client", "gym", "http", "video", "run-humanoid"} <= set(examples())
+    for name, (_, _, out) in examples().items():
+        assert out is not None, f"example {name} shows no output"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """The README's server, on free ports, ordered by its own SERVING line."""
+    folder = tmp_path_factory.mktemp("readme-server")
+    port_file = folder / "port"
+    env = {**os.environ, "TADPOLE_TOKEN": TOKEN}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tadpole",
+            "serve",
+            "--scorer",
+            "mock",
+            "--video-scorer",
+            "mock",
+            "--port",
+            "0",
+            "--http-port",
+            "0",
+            "--port-file",
+            str(port_file),
+        ],  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    http = None
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if m := re.search(r"HTTP on http://[\d.]+:(\d+)", line):
+            http = int(m.group(1))
+        if "SERVING" in line:
+            break
+    else:
+        pytest.fail(f"the server exited with {proc.wait()}")
+    assert http is not None
+    yield {GRPC: f"127.0.0.1:{int(port_file.read_text())}", HTTP: f"127.0.0.1:{http}"}
+    proc.terminate()
+    proc.wait(30)
+
+
+def run_example(code: str, lang: str, cwd: Path, swap: dict[str, str]) -> str:
+    for old, new in swap.items():
+        code = code.replace(old, new)
+    env = {**os.environ, "TADPOLE_TOKEN": TOKEN, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env['PATH']}"  # python, tadpole
+    cmd = (
+        [sys.executable, "-c", code]
+        if lang == "python"
+        else ["bash", "-euo", "pipefail", "-c", code]
+    )
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, timeout=900)
+    assert out.returncode == 0, f"stdout:\n{out.stdout}\nstderr:\n{out.stderr}"
+    return out.stdout
+
+
+@pytest.mark.parametrize("name", ["score-cli", "client", "gym", "http", "video"])
+def test_an_example_prints_what_the_readme_shows(name, server, tmp_path):
+    lang, code, expected = _find(name)
+    assert expected is not None
+    got = run_example(code, lang, tmp_path, server)
+    assert got.strip() == expected.strip()
+
+
+@pytest.mark.slow
+def test_the_run_example_says_it_ends_within_seeding(tmp_path):
+    lang, code, expected = _find("run-humanoid")
+    assert expected is not None
+    got = run_example(code, lang, tmp_path, {})
+    lines = got.splitlines()
+    for line in expected.splitlines():
+        assert line in lines, f"{line!r} not in:\n{got}"
+    assert (tmp_path / "runs" / "humanoid-demo" / "metrics.csv").exists()
