@@ -23,6 +23,7 @@ rendering.ensure_gl_backend()  # before gymnasium's MuJoCo envs import mujoco
 import gymnasium as gym  # noqa: E402
 
 from tadpole.client import RewardClient  # noqa: E402
+from tadpole.common.scoring import InProcessScorer  # noqa: E402
 from tadpole.gym import frame_seed, prepare_frame  # noqa: E402
 from tadpole.protos import video_pb2  # noqa: E402
 from tadpole.server.mock import MockScorer  # noqa: E402
@@ -54,10 +55,14 @@ class RecordingScorer(MockScorer):
         return super().score(jobs)
 
 
-@pytest.fixture
-def scored(serve):
-    """A mock server that records its requests, and a client for it."""
+@pytest.fixture(params=["server", "in-process"])
+def scored(request, serve):
+    """A mock scorer that records its requests, and a FrameScorer for it: a RewardClient of a
+    server running it, or the same scorer in this process (`InProcessScorer`, no server)."""
     scorer = RecordingScorer()
+    if request.param == "in-process":
+        yield scorer, InProcessScorer(scorer)
+        return
     server = serve(scorer_factory=lambda: scorer)
     with RewardClient(f"127.0.0.1:{server.port}") as client:
         yield scorer, client

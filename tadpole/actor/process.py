@@ -144,8 +144,9 @@ class Actor:
             self._close_envs()
             raise
         env = self.envs[0]
-        self.obs_dim = int(env.observation_space.shape[0])
-        self.action_dim = int(env.action_space.shape[0])
+        obs_shape, action_shape = env.observation_space.shape, env.action_space.shape
+        assert obs_shape is not None and action_shape is not None  # Box spaces
+        self.obs_dim, self.action_dim = int(obs_shape[0]), int(action_shape[0])
         self.views = len(env.cameras)
         if config.video and self.views != 1:
             self._close_envs()
