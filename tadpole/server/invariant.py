@@ -1,56 +1,153 @@
-"""Batch-invariant CPU execution: a frame's result must not depend on its batch company.
+"""Batch-invariant execution: a frame's result must not depend on its batch company.
 
-CPU kernels pick their reduction order by batch size: oneDNN convolutions in NCHW, the
-channels-last group-norm kernel, and small-M GEMMs (the UNet's timestep MLP) all give
-per-sample results that drift by a few ulps between batch 1 and batch 32, and the reward's
-weights (w_align = 2000) magnify that past 1e-5. In channels-last layout the convolutions
-are invariant; group norm then runs on an NCHW copy, and 2-D linears as a fixed-order
-elementwise reduction. Measured on the tiny model: bitwise-equal rewards for N = 1..32, at
-no cost in speed. On GPUs this is off: half precision sets the tolerance there.
+Kernels pick their blocking, and so their reduction order, by the shape they are given: a
+GEMM with M = 256 rows sums a row's products in another order than one with M = 64 (measured
+on this CPU at SD's widths: a 1280 -> 1280 projection fed (4, 64, 1280) gives sample 0 a
+different result than fed (1, 64, 1280); so do 3x3 convolutions at 320..2560 channels, NCHW
+and channels-last alike), and the reward's weights (w_align = 2000) magnify a few ulps of the
+noise prediction past 1e-5 in fp32 and to ~1e-2 in bf16.
+
+So every op whose kernel sees the batch runs on pieces of ONE fixed shape, whatever the batch:
+
+- `Linear` (any rank: the timestep MLP's (B, K), the transformers' (B, L, K), the motion
+  modules' (B h w, n, K)): its rows in GEMMs of exactly `LINEAR_ROWS` rows, the last padded
+  with zero rows. A row's result in a fixed-shape GEMM does not depend on its position or on
+  the other rows (checked by `tests/test_invariance.py`).
+- `Conv2d` and `GroupNorm`: one sample at a time (their reductions never cross samples).
+- attention (SDPA and its projections): `ATTENTION_TOKENS` query tokens' worth of batch
+  entries per call, padded with zero entries: one spatial sample at SD's sizes, many
+  temporal entries (n frames each) in the motion modules.
+- `LayerNorm`, elementwise ops, softmax: row-wise kernels, no reduction across rows; as is.
+
+The same holds on a GPU (fixed shapes give cuBLAS/cuDNN/SDPA one kernel each);
+`scripts/gpu_invariance.py` checks it there.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 
-_ROWS_PER_CHUNK = 16
+LINEAR_ROWS = 64
+"""Rows per GEMM call of a batch-invariant Linear: every call has exactly this many."""
+
+ATTENTION_TOKENS = 256
+"""Query tokens per attention call: ceil(ATTENTION_TOKENS / tokens per entry) entries."""
 
 
-class BatchInvariantGroupNorm(torch.nn.GroupNorm):
-    """GroupNorm computed on an NCHW-contiguous copy, returned in the input's layout."""
+def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
+    """x with zero rows appended along dim 0 up to `rows`."""
+    short = rows - x.shape[0]
+    return x if short == 0 else torch.cat([x, x.new_zeros(short, *x.shape[1:])])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        channels_last = (
-            x.dim() == 4
-            and not x.is_contiguous()
-            and x.is_contiguous(memory_format=torch.channels_last)
-        )
-        y = F.group_norm(x.contiguous(), self.num_groups, self.weight, self.bias, self.eps)
-        return y.contiguous(memory_format=torch.channels_last) if channels_last else y
+
+def in_fixed_chunks(
+    fn: Callable[..., torch.Tensor], size: int, x: torch.Tensor, *more: torch.Tensor | None
+) -> torch.Tensor:
+    """fn over dim-0 chunks of exactly `size` entries (the last zero-padded), concatenated.
+
+    `more` are further arguments chunked the same way (None passes through as None); every
+    call of `fn` therefore sees the same shapes, however long dim 0 is.
+    """
+    n = x.shape[0]
+    if n == size:
+        return fn(x, *more)
+    outs = []
+    for start in range(0, n, size):
+        stop = min(start + size, n)
+        parts: list[torch.Tensor | None] = [_pad_rows(x[start:stop], size)]
+        parts += [None if m is None else _pad_rows(m[start:stop], size) for m in more]
+        outs.append(fn(*parts)[: stop - start])
+    return torch.cat(outs)
 
 
 class BatchInvariantLinear(torch.nn.Linear):
-    """Linear whose 2-D inputs are reduced row by row in a fixed order (no M-dependent GEMM)."""
+    """Linear computed in GEMMs of exactly LINEAR_ROWS rows, whatever the input's rank."""
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:  # nn.Linear's name: callers pass input=
-        x = input
-        if x.dim() != 2:
-            return F.linear(x, self.weight, self.bias)
-        rows = [
-            (chunk[:, None, :] * self.weight[None]).sum(-1)  # (m, out)
-            for chunk in x.split(_ROWS_PER_CHUNK)
-        ]
-        y = torch.cat(rows)
-        return y if self.bias is None else y + self.bias
+        rows = input.reshape(-1, input.shape[-1])  # (M, K)
+        y = in_fixed_chunks(lambda r: F.linear(r, self.weight, self.bias), LINEAR_ROWS, rows)
+        return y.reshape(*input.shape[:-1], y.shape[-1])  # (..., N)
+
+
+class BatchInvariantConv2d(torch.nn.Conv2d):
+    """Conv2d run one sample at a time, so the kernel always sees N = 1."""
+
+    def forward(self, input: torch.Tensor) -> torch.Tensor:
+        if input.dim() != 4:  # unbatched (C, H, W): nothing to be invariant to
+            return super().forward(input)
+        return in_fixed_chunks(super().forward, 1, input)
+
+
+class BatchInvariantGroupNorm(torch.nn.GroupNorm):
+    """GroupNorm run one sample at a time, so the kernel always sees N = 1."""
+
+    def forward(self, input: torch.Tensor) -> torch.Tensor:
+        return in_fixed_chunks(super().forward, 1, input)
+
+
+class BatchInvariantAttnProcessor:
+    """Wraps a diffusers attention processor: fixed-size chunks of batch entries per call.
+
+    An attention's work never crosses batch entries, so a chunk of entries gives each entry
+    what the whole batch gives it; each call sees ceil(ATTENTION_TOKENS / tokens per entry)
+    entries (the last chunk padded with zeros), whatever the batch size.
+    """
+
+    def __init__(self, inner: Any):
+        self.inner = inner
+
+    def __call__(
+        self,
+        attn: Any,
+        hidden_states: torch.Tensor,
+        encoder_hidden_states: torch.Tensor | None = None,
+        attention_mask: torch.Tensor | None = None,
+        temb: torch.Tensor | None = None,
+        *args: Any,
+        **kwargs: Any,
+    ) -> torch.Tensor:
+        """The inner processor's output for every entry, computed chunk by chunk."""
+        n = hidden_states.shape[0]
+        channels = hidden_states.shape[-1 if hidden_states.dim() == 3 else 1]  # (B, L, C) or 4-D
+        tokens = hidden_states[0].numel() // channels  # query tokens per entry
+        per_call = max(1, -(-ATTENTION_TOKENS // max(1, tokens)))
+        batched_mask = attention_mask is not None and attention_mask.shape[0] == n
+
+        def call(
+            h: torch.Tensor,
+            e: torch.Tensor | None,
+            m: torch.Tensor | None,
+            t: torch.Tensor | None,
+        ) -> torch.Tensor:
+            return self.inner(
+                attn,
+                h,
+                e,
+                m if batched_mask else attention_mask,
+                t,
+                *args,
+                **kwargs,
+            )
+
+        mask = attention_mask if batched_mask else None
+        return in_fixed_chunks(call, per_call, hidden_states, encoder_hidden_states, mask, temb)
 
 
 def make_batch_invariant(model: torch.nn.Module) -> torch.nn.Module:
-    """Switch a diffusers model, in place, to batch-invariant CPU execution."""
-    model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    """Switch a diffusers model, in place, to batch-invariant execution (see the module doc)."""
+    from diffusers.models.attention_processor import Attention
+
     for m in model.modules():
         if type(m) is torch.nn.GroupNorm:
             m.__class__ = BatchInvariantGroupNorm
         elif type(m) is torch.nn.Linear:
             m.__class__ = BatchInvariantLinear
+        elif type(m) is torch.nn.Conv2d:
+            m.__class__ = BatchInvariantConv2d
+        elif isinstance(m, Attention) and not isinstance(m.processor, BatchInvariantAttnProcessor):
+            m.set_processor(BatchInvariantAttnProcessor(m.processor))  # type: ignore[arg-type]
     return model

@@ -1,0 +1,137 @@
+"""Batch invariance at SD's real widths: a frame scores bitwise the same alone or in a batch.
+
+The tiny model's widest layer has K = 256, where CPU kernels happen to be invariant; at SD's
+widths (K = 1280, 5120, 1024-wide cross-attention, 3x3 convolutions over 320+ channels) they
+are not, so these tests use those widths. Plain ops are compared with their batch-invariant
+versions at those widths, and the `real-width` make-tiny-model size end to end.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tadpole.server.invariant import (
+    LINEAR_ROWS,
+    BatchInvariantAttnProcessor,
+    BatchInvariantConv2d,
+    BatchInvariantGroupNorm,
+    BatchInvariantLinear,
+    make_batch_invariant,
+)
+from tadpole.server.scorer import ScoreJob
+
+DTYPES = [torch.float32, torch.bfloat16]
+
+
+def _alone_and_in_batch(op, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """op(x[:1]) and op(x)[:1]: the first sample alone and inside the whole batch."""
+    with torch.inference_mode():
+        return op(x[:1]), op(x)[:1]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_fixed_shape_gemm_rows_depend_on_neither_position_nor_company(dtype):
+    """What BatchInvariantLinear relies on: in a GEMM of one shape, a row's result is fixed."""
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(1280, 5120, generator=g).to(dtype)
+    x = torch.randn(LINEAR_ROWS, 5120, generator=g).to(dtype)
+    y = torch.nn.functional.linear(x, w)
+    perm = torch.randperm(LINEAR_ROWS, generator=g)
+    torch.testing.assert_close(torch.nn.functional.linear(x[perm], w), y[perm], atol=0, rtol=0)
+    lonely = torch.zeros_like(x)
+    lonely[-1] = x[0]
+    torch.testing.assert_close(torch.nn.functional.linear(lonely, w)[-1], y[0], atol=0, rtol=0)
+
+
+def _linear(k: int, n: int) -> torch.nn.Linear:
+    return torch.nn.Linear(k, n)
+
+
+def _ops() -> dict[str, tuple[torch.nn.Module, tuple[int, ...]]]:
+    """Each wrapped op at one of SD's widths, with its input shape for a batch of 4."""
+    torch.manual_seed(0)
+    return {
+        "linear 3-D 1280->1280 (attention projection)": (_linear(1280, 1280), (4, 64, 1280)),
+        "linear 3-D 5120->1280 (feed-forward out)": (_linear(5120, 1280), (4, 16, 5120)),
+        "linear 3-D 1024->640 (cross-attention k, v)": (_linear(1024, 640), (4, 77, 1024)),
+        "linear 2-D 1280->1280 (timestep MLP)": (_linear(1280, 1280), (4, 1280)),
+        "conv 3x3 320 channels": (torch.nn.Conv2d(320, 320, 3, padding=1), (4, 320, 8, 8)),
+        "conv 3x3 1280 channels": (torch.nn.Conv2d(1280, 1280, 3, padding=1), (4, 1280, 4, 4)),
+        "group norm 32 groups, 640 channels": (torch.nn.GroupNorm(32, 640), (4, 640, 8, 8)),
+    }
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("name", list(_ops()))
+def test_each_op_at_sd_widths_is_batch_invariant_and_still_the_op(name, dtype):
+    plain, shape = _ops()[name]
+    plain = plain.to(dtype).eval()
+    x = torch.randn(shape, generator=torch.Generator().manual_seed(1)).to(dtype)
+    with torch.inference_mode():
+        reference = plain(x)
+    invariant = make_batch_invariant(plain)
+    assert isinstance(
+        invariant, BatchInvariantLinear | BatchInvariantConv2d | BatchInvariantGroupNorm
+    )
+    alone, in_batch = _alone_and_in_batch(invariant, x)
+    torch.testing.assert_close(alone, in_batch, atol=0, rtol=0)
+    with torch.inference_mode():
+        torch.testing.assert_close(invariant(x), reference)  # the same op, to rounding
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_attention_at_sd_widths_is_batch_invariant_and_still_attention(dtype):
+    from diffusers.models.attention_processor import Attention
+
+    torch.manual_seed(0)
+    attn = Attention(640, cross_attention_dim=1024, heads=10, dim_head=64).to(dtype).eval()
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(5, 64, 640, generator=g).to(dtype)  # (B, L, C): an 8x8 latent's tokens
+    text = torch.randn(5, 77, 1024, generator=g).to(dtype)
+    with torch.inference_mode():
+        reference = attn(x, encoder_hidden_states=text)
+    make_batch_invariant(attn)
+    assert isinstance(attn.processor, BatchInvariantAttnProcessor)
+    with torch.inference_mode():
+        alone = attn(x[:1], encoder_hidden_states=text[:1])
+        together = attn(x, encoder_hidden_states=text)
+    torch.testing.assert_close(alone, together[:1], atol=0, rtol=0)
+    torch.testing.assert_close(together, reference)
+
+
+def test_make_batch_invariant_twice_wraps_attention_once():
+    from diffusers.models.attention_processor import Attention
+
+    attn = Attention(64, heads=1, dim_head=64)
+    make_batch_invariant(make_batch_invariant(attn))
+    assert not isinstance(attn.processor.inner, BatchInvariantAttnProcessor)
+
+
+@pytest.fixture(scope="module")
+def real_width_model(tmp_path_factory) -> str:
+    """The `real-width` make-tiny-model size: SD 2.1's widths, one layer per block."""
+    from tadpole.server.tiny import make_tiny_model
+
+    return str(make_tiny_model(tmp_path_factory.mktemp("models") / "rw", size="real-width"))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_real_width_model_scores_bitwise_alone_and_in_any_batch(real_width_model, dtype):
+    from tadpole.server.diffusion import DiffusionScorer
+
+    scorer = DiffusionScorer(real_width_model, device="cpu", dtype=dtype)  # invariant: default
+    frames = np.random.default_rng(0).integers(0, 256, (3, 64, 64, 3), dtype=np.uint8)
+    seeds = np.array([11, 12, 13], dtype=np.uint64)
+    alone = scorer.score([ScoreJob(frames[:1], "a person standing", seeds[:1])])[0]
+    batch, other = scorer.score(
+        [
+            ScoreJob(frames, "a person standing", seeds),
+            ScoreJob(frames[1:], "a dog running", seeds[1:]),
+        ]
+    )
+    assert np.isfinite(batch.reward).all() and np.isfinite(other.reward).all()
+    np.testing.assert_array_equal(batch.reward[:1], alone.reward)
+    np.testing.assert_array_equal(batch.align[:1], alone.align)
+    np.testing.assert_array_equal(batch.rec[:1], alone.rec)
