@@ -52,6 +52,7 @@ __all__ = [
     "RETRYABLE",
     "AsyncRewardClient",
     "ClipResult",
+    "DeadlineExceeded",
     "RewardClient",
     "RewardResult",
     "build_request",
@@ -119,6 +120,40 @@ def chunk_frames(frame_bytes: int, max_message_bytes: int, limits: reward_pb2.Li
     largest = min(max_message_bytes, limits.max_message_bytes or max_message_bytes)
     by_size = max(1, (largest - REQUEST_HEADROOM_BYTES) // frame_bytes)
     return int(min(limits.max_request_frames or by_size, by_size))
+
+
+class DeadlineExceeded(grpc.RpcError):
+    """A Score call's deadline passed; the details say how much work it was and what to raise.
+
+    It is a `grpc.RpcError` with `code()` DEADLINE_EXCEEDED, so callers that check codes
+    keep working."""
+
+    def __init__(self, cause: grpc.RpcError, timeout_s: float, frames: int, noise_samples: int):
+        super().__init__()
+        draws = f" x {noise_samples} noise draws" if noise_samples > 1 else ""
+        self._details = (
+            f"{cause.details()}: the deadline of {timeout_s:g} s for {frames} frame(s){draws} "
+            "passed. A real diffusion model on a CPU or a busy server needs more: raise "
+            "RewardClient(timeout_s=...) or score(timeout_s=...)"
+        )
+
+    def code(self) -> grpc.StatusCode:
+        return grpc.StatusCode.DEADLINE_EXCEEDED
+
+    def details(self) -> str:
+        return self._details
+
+    def __str__(self) -> str:
+        return f"DEADLINE_EXCEEDED: {self._details}"
+
+
+def explain_deadline(
+    error: grpc.RpcError, timeout_s: float, frames: int, noise_samples: int
+) -> grpc.RpcError:
+    """`error`, or for DEADLINE_EXCEEDED a `DeadlineExceeded` that says what to raise."""
+    if error.code() != grpc.StatusCode.DEADLINE_EXCEEDED:
+        return error
+    return DeadlineExceeded(error, timeout_s, frames, noise_samples)
 
 
 class _ClientBase:
@@ -256,15 +291,20 @@ class RewardClient(_ClientBase):
             negative_prompt=negative_prompt,
         )
         timeout = self._timeout(timeout_s)
-        if len(requests) == 1:
-            return join_results(
-                [self.stub.Score(requests[0], timeout=timeout, metadata=self._metadata)]
-            )
+        try:
+            if len(requests) == 1:
+                return join_results(
+                    [self.stub.Score(requests[0], timeout=timeout, metadata=self._metadata)]
+                )
+        except grpc.RpcError as e:
+            raise explain_deadline(e, timeout, n, noise_samples) from None
         calls = [
             self.stub.Score.future(r, timeout=timeout, metadata=self._metadata) for r in requests
         ]
         try:
             return join_results([call.result() for call in calls])
+        except grpc.RpcError as e:
+            raise explain_deadline(e, timeout, n, noise_samples) from None
         finally:
             for call in calls:
                 call.cancel()  # a no-op for finished calls; drops the rest after an error
@@ -371,6 +411,8 @@ class AsyncRewardClient(_ClientBase):
         ]
         try:
             return join_results(await asyncio.gather(*tasks))
+        except grpc.RpcError as e:
+            raise explain_deadline(e, timeout, n, noise_samples) from None
         finally:
             for task in tasks:
                 task.cancel()  # a no-op for finished calls; drops the rest after an error

@@ -12,9 +12,11 @@ import subprocess
 import sys
 import threading
 
+import grpc
 import numpy as np
+import pytest
 
-from tadpole.client import RewardClient
+from tadpole.client import DeadlineExceeded, RewardClient
 
 SERVER = """
 import sys, threading
@@ -89,3 +91,23 @@ def test_a_paper_sized_request_is_retried_across_a_server_restart():
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+def test_a_deadline_error_says_how_much_work_it_was_and_what_to_raise(serve):
+    """#17.4: the default 30 s deadline is shorter than one real Score call on a CPU; the
+    error must say what to raise."""
+    from test_server_limits import GatedScorer
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer)
+    frames = np.zeros((3, 8, 8, 3), np.uint8)
+    with RewardClient(f"127.0.0.1:{server.port}", timeout_s=0.5) as client:
+        client.info(timeout_s=60)  # the limits, fetched before the clock matters
+        try:
+            with pytest.raises(DeadlineExceeded) as e:
+                client.score(frames, "a person standing", noise_samples=2)
+        finally:
+            scorer.gate.set()
+    assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert "0.5 s for 3 frame(s) x 2 noise draws" in e.value.details()
+    assert "timeout_s=" in str(e.value)

@@ -18,12 +18,14 @@ BENCHMARKS = {
     "act-burst": "tadpole.benchmarks.act_burst",
     "job": "tadpole.benchmarks.job",
     "ray": "tadpole.benchmarks.ray_overhead",
+    "hostile": "tadpole.benchmarks.hostile",
+    "soak": "tadpole.benchmarks.soak",
 }
 
 
 def run(name: str, argv: list[str]) -> int:
     """Run one benchmark (or `all` of the CPU ones) with its own argv."""
-    heavy = ("gpu-unet", "job", "ray")  # a GPU; a whole `tadpole run` (two for ray)
+    heavy = ("gpu-unet", "job", "ray", "hostile", "soak")  # a GPU; whole runs; minutes of load
     names = [n for n in BENCHMARKS if n not in heavy] if name == "all" else [name]
     for n in names:
         if n not in BENCHMARKS:
