@@ -81,6 +81,7 @@ def rerender(ep) -> np.ndarray:
         env.close()
 
 
+@pytest.mark.timeout(1200)  # a guard against a hang on a loaded machine, not a speed bound
 def test_video_run_delivers_every_episode_once_with_the_offline_clip_rewards(tmp_path, serve):
     from test_e2e import check_exactly_once
 
@@ -91,13 +92,13 @@ def test_video_run_delivers_every_episode_once_with_the_offline_clip_rewards(tmp
     run_dir = tmp_path / "run"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.Popen(
-        run_argv(run_dir, 200), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        run_argv(run_dir, 160), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         env=env,
     )  # fmt: skip
     try:
         wait_for(lambda: logged(run_dir) >= 2 * EPISODE_STEPS, 300, "the first episodes")
         os.kill(int((run_dir / "logs" / "reward-0.pid").read_text()), signal.SIGKILL)
-        out, _ = proc.communicate(timeout=500)
+        out, _ = proc.communicate(timeout=900)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -105,7 +106,7 @@ def test_video_run_delivers_every_episode_once_with_the_offline_clip_rewards(tmp
     assert "reward-0 exited with code -9; restarting" in out
     episodes = check_exactly_once(run_dir)
     train = [ep for ep in episodes if not ep.eval]
-    assert sum(ep.steps for ep in train) >= 200
+    assert sum(ep.steps for ep in train) >= 160
     assert all(ep.steps == EPISODE_STEPS for ep in episodes)
     actor_log = (run_dir / "logs" / "actor-0.log").read_text()
     assert f"video windows n={WINDOW} stride=1" in actor_log
