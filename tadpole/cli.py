@@ -124,15 +124,26 @@ def _serve(args: argparse.Namespace) -> int:
     )
     stop.wait()
     print("tadpole serve: shutting down", flush=True)
-    if http is not None:
-        http.stop()
-    if not server.stop(grace=2.0):
-        # grpcio did not confirm its stop (it can hang after broken streams), and its threads
-        # would hold the interpreter's exit: leave now, within the grace period's bound.
-        print("tadpole serve: stopped (some streams were still open)", flush=True)
+    grace = SHUTDOWN_GRACE_S
+    http_stopper = None
+    if http is not None:  # both protocols drain side by side, within one grace period
+        http_stopper = threading.Thread(target=http.stop, args=(grace,), daemon=True)
+        http_stopper.start()
+    clean = server.stop(grace=grace)
+    if http_stopper is not None:
+        http_stopper.join(grace + 2.0)
+        clean = clean and not http_stopper.is_alive()
+    if not clean:
+        # grpcio did not confirm its stop (it can hang after broken streams), or uvicorn did
+        # not end; their threads would hold the interpreter's exit: leave now, in bound.
+        print("tadpole serve: stopped (some calls were still open)", flush=True)
         sys.stderr.flush()
         os._exit(0)
     return 0
+
+
+SHUTDOWN_GRACE_S = 2.0
+"""`tadpole serve` lets in-flight calls finish this long after SIGTERM (then at most ~2 s more)."""
 
 
 def is_loopback(host: str) -> bool:

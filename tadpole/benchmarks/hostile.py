@@ -29,7 +29,6 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from concurrent import futures
 from pathlib import Path
 
 import grpc
@@ -225,9 +224,17 @@ def overload(server: ServerProcess, n: int = 128, deadline_s: float = 5.0) -> No
     channel.close()
     when = f"{min(first) * 1000:.0f} ms" if first else f"none within the {deadline_s:g} s deadline"
     print(f"  gRPC, {n} concurrent Score calls: first refusal {when}; {dict(codes)}")
-    if server.http_port is None:
-        return
-    import httpx
+    if server.http_port is not None:
+        time.sleep(2.0)  # the gRPC calls' leftovers drain from the queue first
+        http_overload(server.http_port, n, deadline_s)
+
+
+def http_overload(port: int, n: int, deadline_s: float) -> None:
+    """n requests sent at once on n connections opened beforehand (so the client's own
+    connection set-up does not spread the arrivals); the time to the first 429."""
+    import selectors
+    import socket
+
     import msgpack
 
     batch = np.zeros((1, 64, 64, 3), np.uint8)
@@ -235,33 +242,39 @@ def overload(server: ServerProcess, n: int = 128, deadline_s: float = 5.0) -> No
         {"prompt": "a person standing", "frames": batch.tobytes(), "shape": [1, 64, 64, 3]},
         use_bin_type=True,
     )
-    url = f"http://127.0.0.1:{server.http_port}/v1/score"
+    head = (
+        f"POST /v1/score HTTP/1.1\r\nHost: bench\r\nContent-Type: application/msgpack\r\n"
+        f"X-Timeout-Seconds: {deadline_s:g}\r\nContent-Length: {len(body)}\r\n"
+        "Connection: close\r\n\r\n"
+    ).encode()
+    conns = [socket.create_connection(("127.0.0.1", port), timeout=60) for _ in range(n)]
+    selector = selectors.DefaultSelector()
     started = time.monotonic()
+    for c in conns:
+        c.sendall(head + body)
+        c.setblocking(False)
+        selector.register(c, selectors.EVENT_READ)
     statuses: Counter[str] = Counter()
-    first_429: list[float] = []
-    lock = threading.Lock()
-
-    def post() -> None:
-        try:
-            r = httpx.post(
-                url,
-                content=body,
-                headers={"content-type": "application/msgpack", "x-timeout-seconds": "5"},
-                timeout=30,
-            )
-            status = str(r.status_code)
-        except httpx.HTTPError as e:
-            status = type(e).__name__
-        with lock:
+    first: float | None = None
+    pending = set(conns)
+    until = time.monotonic() + 4 * deadline_s + 30
+    while pending and time.monotonic() < until:
+        for key, _ in selector.select(timeout=1.0):
+            c = key.fileobj
+            assert isinstance(c, socket.socket)
+            data = c.recv(65536)
+            status = data.split(b" ", 2)[1].decode() if data.startswith(b"HTTP/") else "closed"
             statuses[status] += 1
-            if status == "429":
-                first_429.append(time.monotonic() - started)
-
-    with futures.ThreadPoolExecutor(n) as pool:
-        for f in [pool.submit(post) for _ in range(n)]:
-            f.result()
-    when = f"{min(first_429) * 1000:.0f} ms" if first_429 else "none"
-    print(f"  HTTP, {n} concurrent requests: first 429 {when}; {dict(statuses)}")
+            if status == "429" and first is None:
+                first = time.monotonic() - started
+            selector.unregister(c)
+            c.close()
+            pending.discard(c)
+    for c in pending:
+        statuses["no answer"] += 1
+        c.close()
+    when = f"{first * 1000:.0f} ms" if first is not None else "none"
+    print(f"  HTTP, {n} requests sent at once: first 429 {when}; {dict(statuses)}")
 
 
 def shutdown_after_stream_garbage(server: ServerProcess) -> None:
@@ -301,18 +314,28 @@ def main(argv: list[str] | None = None) -> int:
         help="run the server from this source tree (PYTHONPATH), e.g. an old checkout",
     )
     p.add_argument("--label", default="this tree", help="what the figures are of")
+    p.add_argument(
+        "--phases",
+        default="garbage,idle,overload,shutdown",
+        help="which of garbage, idle, overload, shutdown to run (comma list)",
+    )
     args = p.parse_args(argv)
+    phases = set(args.phases.split(","))
     server_args = ["--scorer", "mock", "--video-scorer", "mock", "--http-port", "0"]
     server_args += ["--mock-latency-ms", "250", "--max-batch", "1", "--max-queue", "64"]
     server = ServerProcess(server_args, args.server_pythonpath)
     print(f"hostile clients vs tadpole serve ({args.label}), pid {server.proc.pid}:")
     try:
         print(f"  start: RSS {server.rss_mb():.0f} MB, {server.fds()} fds")
-        garbage(server, args.garbage)
-        idle_streams(server, args.idle_streams)
-        overload(server)
+        if "garbage" in phases:
+            garbage(server, args.garbage)
+        if "idle" in phases:
+            idle_streams(server, args.idle_streams)
+        if "overload" in phases:
+            overload(server)
         print(f"  before shutdown: RSS {server.rss_mb():.0f} MB, {server.fds()} fds")
-        shutdown_after_stream_garbage(server)
+        if "shutdown" in phases:
+            shutdown_after_stream_garbage(server)
     finally:
         server.kill()
     return 0
