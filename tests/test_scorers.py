@@ -180,3 +180,29 @@ def test_mock_latency_is_per_batch(frames):
     started = time.perf_counter()
     mock.score([job(frames, range(8)), job(frames, range(8))])
     assert 0.05 <= time.perf_counter() - started < 0.5
+
+
+def test_an_image_request_is_windows_of_one_frame(frames):
+    """One core: N frames as an image job, as N one-frame clips and as N one-frame windows of
+    cached latents give the same terms; the mock's motion term is zero at n = 1."""
+    from tadpole.server.mock import MockVideoScorer, frame_latents
+
+    for mock in (MockScorer(), MockVideoScorer()):
+        seeds = np.arange(10, 18, dtype=np.uint64)
+        image = mock.score([job(frames, seeds)])[0]
+        clips = mock.score(
+            [
+                ScoreJob.of_clip(frames[i : i + 1], [0], PROMPT, int(s), (400, 500))
+                for i, s in enumerate(seeds)
+            ]
+        )
+        latents = frame_latents(frames)
+        windows = mock.score(
+            [
+                ScoreJob.of_window(latents[i : i + 1], PROMPT, int(s), (400, 500))
+                for i, s in enumerate(seeds)
+            ]
+        )
+        for i in range(len(frames)):
+            assert clips[i].reward[0] == image.reward[i] == windows[i].reward[0]
+            assert clips[i].timesteps[0] == image.timesteps[i]

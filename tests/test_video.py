@@ -247,7 +247,7 @@ def test_each_frame_is_answered_with_the_steps_final_as_of_it(video_server):
     n, stride, t_len = 4, 2, 11
     frames = episode(t_len)
     for known in (None, t_len):
-        ref = SlidingWindowReward(n, stride, known)
+        ref = SlidingWindowReward(n, stride, known, alignment="step")  # a stream's default
         with VideoSession(address, PROMPT, n, stride, seed=5, episode_length=known) as s:
             for frame in frames:
                 got = s.send(frame, wait=True)
@@ -420,6 +420,17 @@ BAD_STREAMS = {
         "ended after 1 frames but episode_length is 3",
     ),
     "no end message": ([start_msg(), frame_msg(F64)], "the stream closed before an end message"),
+    "a parameter in params and in its older field": (
+        [start_msg(w_align=1.0, params={"w_align": 2.0})],
+        "w_align is set both in params and in the older field",
+    ),
+    "contrastive without a negative prompt": (
+        [start_msg(params={"variant": "contrastive"})],
+        "the contrastive variant needs a negative_prompt",
+    ),
+    "unknown variant": ([start_msg(params={"variant": "best"})], "variant must be one of"),
+    "noise samples": ([start_msg(params={"noise_samples": 99})], "noise_samples must be in"),
+    "unknown alignment": ([start_msg(alignment="end")], "alignment must be one of reset, step"),
 }
 
 
@@ -486,3 +497,79 @@ def test_frame_seeds_are_per_frame_and_per_window():
     assert frame_seed(1, 0) != frame_seed(1, 1) != frame_seed(2, 1)
     assert window_seed(1, 4) != frame_seed(1, 4)
     assert frame_seeds(1, 2, 5).tolist() == [frame_seed(1, k) for k in (2, 3, 4)]
+
+
+# -- every reward variant, noise samples and the authors' alignment, through one core ----------
+
+SESSION_CASES = [
+    {"variant": "contrastive", "negative_prompt": "a dog sitting", "noise_samples": 2},
+    {"variant": "rec", "alignment": "reset"},
+    {"variant": "paper", "noise_samples": 3, "alignment": "reset"},
+]
+
+
+@pytest.mark.parametrize("case", SESSION_CASES)
+def test_a_session_takes_every_variant_noise_samples_and_an_alignment(video_server, case):
+    """RewardParams and alignment in the start reach every window: the stream equals
+    score_episode and ScoreClip with the same parameters; "reset" gives T rewards for o_0..o_T."""
+    from tadpole.protos import reward_pb2
+
+    address, _ = video_server(MockVideoScorer())
+    frames = episode(7)
+    alignment = case.get("alignment", "step")
+    reward = {k: v for k, v in case.items() if k != "alignment"}
+    params = reward_pb2.RewardParams(**reward)
+    messages = [start_msg(seed=3, params=params, alignment=case.get("alignment", ""))]
+    messages += [frame_msg(f) for f in frames] + [END]
+    with grpc.insecure_channel(address) as channel:
+        stub = video_pb2_grpc.VideoRewardServiceStub(channel)
+        responses = list(stub.ScoreVideo(iter(messages), timeout=30))
+        clip = stub.ScoreClip(
+            video_pb2.ScoreClipRequest(
+                prompt=PROMPT,
+                frames=frames.tobytes(),
+                shape=list(frames.shape),
+                window=4,
+                stride=2,
+                seed=3,
+                params=params,
+                alignment=case.get("alignment", ""),
+            ),
+            timeout=30,
+        )
+    started = responses[0].started
+    assert started.params.variant == case["variant"] and started.alignment == alignment
+    assert started.params.noise_samples == case.get("noise_samples", 1)
+    offline = score_episode(
+        MockVideoScorer(), frames, PROMPT, 4, 2, seed=3, alignment=alignment, **reward
+    )
+    steps = [k for r in responses for k in r.steps]
+    rewards = [x for r in responses for x in r.rewards]
+    assert steps == list(range(len(frames) - (alignment == "reset")))
+    np.testing.assert_allclose(rewards, offline.rewards, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(clip.rewards, offline.rewards, atol=1e-6, rtol=0)
+    paper = score_episode(MockVideoScorer(), frames, PROMPT, 4, 2, seed=3, alignment=alignment)
+    assert not np.allclose(offline.rewards, paper.rewards)  # the parameters changed something
+
+
+def test_contrastive_windows_on_the_tiny_video_model_follow_the_math(video_scorer):
+    """The tiny AnimateDiff model scores a contrastive window with its negative branch, batched
+    with a paper window, each as alone; a negative equal to the prompt gives zero reward."""
+    frames = episode(8)
+    latents = video_scorer.encode([EncodeJob(frames, frame_seeds(2, 0, 8))])[0]
+    contrastive = WindowJob(
+        latents[0:4], PROMPT, 1, variant="contrastive", negative_prompt="a dog", noise_samples=2
+    )
+    paper = WindowJob(latents[2:6], PROMPT, 2)
+    together = video_scorer.score([contrastive, paper])
+    for job, terms in zip([contrastive, paper], together, strict=True):
+        alone = video_scorer.score([job])[0]
+        np.testing.assert_allclose(terms.reward, alone.reward, atol=1e-5, rtol=0)
+    c = together[0]
+    assert c.rec_negative is not None and c.reward.shape == (4,)
+    expect = np.sign(200.0 * (c.rec - c.rec_negative)) * np.log1p(
+        np.abs(200.0 * (c.rec - c.rec_negative))
+    )
+    np.testing.assert_allclose(c.reward, expect, rtol=1e-4, atol=1e-5)
+    same = WindowJob(latents[0:4], PROMPT, 1, variant="contrastive", negative_prompt=PROMPT)
+    np.testing.assert_allclose(video_scorer.score([same])[0].reward, 0.0, atol=1e-6)

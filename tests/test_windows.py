@@ -82,7 +82,9 @@ CASES = [
 
 def drive(n, s, t_len, terms, *, known: bool, delay: int, seed: int):
     """Feed frames; score issued windows `delay` events late, in a shuffled order."""
-    agg = SlidingWindowReward(n, s, t_len if known else None, w_align=W1, w_rec=W2)
+    agg = SlidingWindowReward(
+        n, s, t_len if known else None, w_align=W1, w_rec=W2, alignment="step"
+    )
     rng = random.Random(seed)
     queue: list[Window] = []
     scored: set[tuple[int, int]] = set()
@@ -129,7 +131,7 @@ def test_aggregator_matches_brute_force(n, s, t_len):
 def test_n1_is_per_frame_scoring():
     """n = 1, stride 1: one window per frame, and the step's reward is that frame's reward."""
     rng = np.random.default_rng(0)
-    agg = SlidingWindowReward(1, 1, w_align=W1, w_rec=W2)
+    agg = SlidingWindowReward(1, 1, w_align=W1, w_rec=W2, alignment="step")
     for k in range(6):
         (w,) = agg.add_frame()
         assert w == Window(k, k + 1)
@@ -155,7 +157,7 @@ def test_delay_of_finality_with_and_without_a_known_length():
     """Unknown length: step k is final once the window stopping at k + n - 1 (or later) is in."""
     n, s = 4, 2
     for known in (None, 12):
-        agg = SlidingWindowReward(n, s, known)
+        agg = SlidingWindowReward(n, s, known, alignment="step")
         final_after: dict[int, int] = {}
         for frame in range(12):
             for w in agg.add_frame():
@@ -183,7 +185,7 @@ def test_bad_parameters_are_refused(args, match):
 
 
 def test_misuse_is_refused_with_a_reason():
-    agg = SlidingWindowReward(2, 1, 2)
+    agg = SlidingWindowReward(2, 1, 2, alignment="step")
     assert agg.add_frame() == []
     (w,) = agg.add_frame()
     with pytest.raises(ValueError, match="only 2 frames"):
@@ -195,12 +197,98 @@ def test_misuse_is_refused_with_a_reason():
         agg.add_terms(w, np.zeros(2), np.zeros(2))
     with pytest.raises(ValueError, match="only 2 frames"):
         agg.add_frame()
-    unknown = SlidingWindowReward(2, 1)
+    unknown = SlidingWindowReward(2, 1, alignment="step")
     unknown.add_frame()
     unknown.end()
     with pytest.raises(ValueError, match="has ended"):
         unknown.add_frame()
-    early = SlidingWindowReward(2, 1, 5)
+    early = SlidingWindowReward(2, 1, 5, alignment="step")
     early.add_frame()
     with pytest.raises(ValueError, match="ended after 1 frames but episode_length is 5"):
         early.end()
+
+
+# -- the authors' alignment (the default): windows start at the reset frame o_0 ---------------
+
+
+def authors_windows(steps: int, n: int, s: int) -> set[tuple[int, int]]:
+    """The authors' windows over the observations o_0 .. o_T of T steps, as [start, stop):
+    o_0 .. o_{n-1}, then every s observations while a whole window fits, and one forced to
+    end at o_T; an episode of fewer than n observations is one window of all of them."""
+    count = steps + 1
+    if count <= n:
+        return {(0, count)}
+    return {(a, a + n) for a in range(0, count - n + 1, s)} | {(count - n, count)}
+
+
+def authors_rewards(steps: int, n: int, s: int, terms) -> np.ndarray:
+    """Step t: mean over the windows that contain o_{t+1} of the reward at its position."""
+    out = []
+    for t in range(steps):
+        vals = []
+        for start, stop in authors_windows(steps, n, s):
+            if start <= t + 1 < stop:
+                a, r = terms[(start, stop)]
+                pos = t + 1 - start
+                vals.append(ref_symlog(W1 * a[pos]) + ref_symlog(W2 * r[pos]))
+        out.append(np.mean(vals))
+    return np.array(out)
+
+
+AUTHOR_CASES = [
+    (n, s, steps)
+    for n in (1, 2, 4, 8)
+    for s in range(1, n + 1)
+    for steps in sorted({1, n - 1, n, n + 1, 3 * s + 1, 2 * n + 1, 17} - {0})
+]
+
+
+@pytest.mark.parametrize("n,s,steps", AUTHOR_CASES)
+def test_default_alignment_matches_the_authors_windows(n, s, steps):
+    """Fed o_0 .. o_T, the aggregator scores the authors' windows and gives their rewards."""
+    windows = authors_windows(steps, n, s)
+    rng = np.random.default_rng(n * 1000 + s * 100 + steps)
+    terms = {
+        w: (rng.uniform(0, 1e-3, w[1] - w[0]), rng.normal(0, 1e-3, w[1] - w[0])) for w in windows
+    }
+    expect = authors_rewards(steps, n, s, terms)
+    for known in (None, steps):
+        agg = SlidingWindowReward(n, s, known, w_align=W1, w_rec=W2)
+        assert agg.alignment == "reset"
+        issued, finals = [], []
+        for _ in range(steps + 1):  # o_0 first
+            for w in agg.add_frame():
+                issued.append((w.start, w.stop))
+                agg.add_terms(w, *terms[(w.start, w.stop)])
+            finals += agg.take_final()
+        for w in agg.end():
+            issued.append((w.start, w.stop))
+            agg.add_terms(w, *terms[(w.start, w.stop)])
+        finals += agg.take_final()
+        assert set(issued) == windows and len(issued) == len(windows)
+        assert agg.done and agg.final_steps == steps
+        assert [k for k, _ in finals] == list(range(steps)), "each step once, in order"
+        np.testing.assert_allclose([r for _, r in finals], expect, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(agg.rewards(), expect, rtol=1e-12, atol=1e-12)
+
+
+def test_the_step_alignment_misses_the_authors_windows():
+    """What the issue measured: n = 4, s = 2 over 150 steps, 1 of 75 windows is the same."""
+    steps, n, s = 150, 4, 2
+    step_aligned = {(a + 1, b + 1) for a, b in ref_windows(steps, n, s)}  # frame k is o_{k+1}
+    theirs = authors_windows(steps, n, s)
+    assert len(theirs) == 75 and len(step_aligned & theirs) == 1
+    # n = 4, s = 1: step 0 (o_1) is covered twice in the authors' alignment, once in "step"
+    assert sum(a <= 1 < b for a, b in authors_windows(10, 4, 1)) == 2
+
+
+def test_reset_alignment_counts_steps_not_frames():
+    agg = SlidingWindowReward(2, 1, 3)  # 3 steps: o_0 .. o_3
+    for _ in range(4):
+        for w in agg.add_frame():
+            agg.add_terms(w, np.zeros(w.length), np.zeros(w.length))
+    assert agg.ended and agg.steps == 3 and agg.rewards().shape == (3,)
+    with pytest.raises(ValueError, match="only 4 frames"):
+        agg.add_frame()
+    with pytest.raises(ValueError, match="alignment must be one of reset, step"):
+        SlidingWindowReward(2, 1, alignment="end")  # type: ignore[arg-type]

@@ -59,8 +59,9 @@ from tadpole.common.auth import (
     server_credentials,
     validate_token,
 )
-from tadpole.common.batcher import BatcherClosed, DynamicBatcher, QueueFull
+from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode
+from tadpole.common.status import abort, deadline_of, time_left
 from tadpole.common.threads import configure_torch
 from tadpole.config import from_args
 from tadpole.learner.config import LearnConfig, build_parser
@@ -708,14 +709,12 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             request.explore,
             request.eval,
         )
-        remaining = context.time_remaining()
-        deadline = None if remaining is None else time.monotonic() + remaining
+        deadline = deadline_of(context)
         try:
-            actions, random = self.batcher.submit(item, states.shape[0], deadline).result()
-        except QueueFull as e:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
-        except BatcherClosed as e:
-            context.abort(grpc.StatusCode.UNAVAILABLE, str(e))
+            pending = self.batcher.submit(item, states.shape[0], deadline)
+            actions, random = pending.result(timeout=time_left(deadline))
+        except Exception as e:  # full, closed, deadline passed, the planner failed: one table
+            abort(context, e, "planning")
         return learner_pb2.ActResponse(
             actions=np.ascontiguousarray(actions, dtype="<f4").tobytes(),
             shape=list(actions.shape),

@@ -55,9 +55,9 @@ from starlette.requests import ClientDisconnect
 
 import tadpole
 from tadpole.common.serve_config import ServeConfig
+from tadpole.common.status import status_for
 from tadpole.server.auth import http_token_guard, read_tls_files
-from tadpole.server.batcher import BatcherClosed, DeadlineExpired, QueueFull
-from tadpole.server.requests import MAX_WEIGHT, InvalidRequest
+from tadpole.server.requests import MAX_WEIGHT, InvalidRequest, merge_reward_values
 from tadpole.server.reward import VARIANTS
 from tadpole.server.scorer import FrameTerms, ScoreJob
 from tadpole.server.service import ScoringCore
@@ -174,6 +174,28 @@ class NoiseRange(_Strict):
     high: Int32
 
 
+class RewardParams(_Strict):
+    """The reward parameters as one object (gRPC's RewardParams); each absent: the default."""
+
+    noise_range: NoiseRange | None = None
+    w_align: float | None = None
+    w_rec: float | None = None
+    noise_samples: UInt32 = 0
+    variant: str | None = None
+    negative_prompt: str | None = None
+
+    def values(self) -> dict[str, Any]:
+        nr = self.noise_range
+        return {
+            "noise_range": None if nr is None else (nr.low, nr.high),
+            "w_align": self.w_align,
+            "w_rec": self.w_rec,
+            "noise_samples": self.noise_samples,
+            "variant": self.variant or None,
+            "negative_prompt": self.negative_prompt or None,
+        }
+
+
 class _ScoreRequestFields(_Strict):
     prompt: str = Field(
         description='Text prompt, e.g. "a person standing". Non-empty, at most '
@@ -211,6 +233,11 @@ class _ScoreRequestFields(_Strict):
     negative_prompt: str | None = Field(
         default=None,
         description="The contrastive variant's other prompt (required there, refused otherwise).",
+    )
+    params: RewardParams | None = Field(
+        default=None,
+        description="The reward parameters as one object, as gRPC's ScoreRequest.params: each "
+        "one set here replaces its field above; one set in both places is refused.",
     )
 
 
@@ -302,6 +329,14 @@ class _Reject(Exception):
         self.headers = headers
 
 
+def _rejected(error: Exception) -> _Reject:
+    """A failure as the shared status table answers it (`tadpole.common.status`)."""
+    status = status_for(error)
+    if status.code == "INTERNAL":
+        log.error("scoring failed", exc_info=error)
+    return _Reject(status.http, status.detail, {"Retry-After": "1"} if status.retry_after else None)
+
+
 def _one_line(text: str, limit: int = MAX_DETAIL_CHARS) -> str:
     text = " ".join(str(text).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
@@ -361,23 +396,27 @@ def _to_job(body: bytes, encoding: Encoding, core: ScoringCore) -> ScoreJob:
     else:
         assert isinstance(request, ScoreRequestMsgpack)
         frames = request.frames
-    nr = request.noise_range
+    own = RewardParams(
+        noise_range=request.noise_range,
+        w_align=request.w_align,
+        w_rec=request.w_rec,
+        noise_samples=request.noise_samples,
+        variant=request.variant,
+        negative_prompt=request.negative_prompt,
+    ).values()
     try:
+        inner = None if request.params is None else request.params.values()
+        reward = merge_reward_values(own, inner)
         return core.parse(
             prompt=request.prompt,
             frames=frames,
             shape=request.shape,
             seeds=request.seeds,
-            noise_range=None if nr is None else (nr.low, nr.high),
-            w_align=request.w_align,
-            w_rec=request.w_rec,
-            noise_samples=request.noise_samples,
-            variant=request.variant,
-            negative_prompt=request.negative_prompt,
             timestep_seeds=request.timestep_seeds,
+            **reward,
         )
     except InvalidRequest as e:
-        raise _Reject(422, str(e)) from None
+        raise _rejected(e) from None
 
 
 def _is_q_zero(param: str) -> bool:
@@ -502,13 +541,8 @@ async def _result(
         raise _Reject(503, "the request was cancelled")
     try:
         return result.result()
-    except DeadlineExpired:
-        raise _Reject(504, "deadline passed before scoring") from None
-    except BatcherClosed:
-        raise _Reject(503, "the server is shutting down") from None
     except Exception as e:
-        log.exception("scoring failed")
-        raise _Reject(500, f"scoring failed: {type(e).__name__}") from None
+        raise _rejected(e) from None
 
 
 def _error(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
@@ -654,10 +688,8 @@ def create_app(
                 raise _Reject(504, "deadline passed before scoring")
             try:
                 future = c.submit(job, deadline)
-            except QueueFull as e:
-                raise _Reject(429, f"{e}; retry with backoff", {"Retry-After": "1"}) from None
-            except BatcherClosed:
-                raise _Reject(503, "the server is shutting down") from None
+            except Exception as e:  # QueueFull, BatcherClosed
+                raise _rejected(e) from None
             terms = await _result(request, future, remaining)
             content = _encode(terms, job, answer)
             frames, status = job.n, 200

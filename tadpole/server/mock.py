@@ -1,12 +1,15 @@
-"""`MockScorer`: a stand-in for the diffusion model, for CPU tests and batching benchmarks.
+"""`MockScorer`: a stand-in for the diffusion models, for CPU tests and batching benchmarks.
 
-It has no model. Its fake noise predictions are cheap deterministic functions of the frame's
-content (pooled to a 4 x 8 x 8 "latent"), a pattern hashed from the prompt, and the frame's
-seeded draws, and they go through the same reward math as the real scorer. Frames whose
-pooled content looks like the prompt's pattern score higher. A contrastive job gets a third
-fake prediction from its negative prompt's pattern, as the diffusion scorer gets a third UNet
-branch. `latency_s` sleeps once per batch to stand in for a GPU forward pass, so batching gains
-can be measured on a CPU.
+It has no model. Its fake noise predictions are cheap deterministic functions of each frame's
+content (pooled to a 4 x 8 x 8 "latent"), of the change from the previous frame of its window
+(the motion term: zero for windows of one frame, so images see none), of a pattern hashed from
+the prompt, and of the window's seeded draws, and they go through the same reward math as the
+real scorers. Frames whose pooled content looks like the prompt's pattern score higher. A
+contrastive job gets a third fake prediction from its negative prompt's pattern, as the
+diffusion scorers get a third UNet branch. `latency_s` sleeps once per `score` call to stand
+in for a GPU forward pass, so batching gains can be measured on a CPU.
+
+`MockVideoScorer()` is the same mock with AnimateDiff's linear noise schedule.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -21,21 +25,31 @@ import torch.nn.functional as F
 
 from tadpole.server.reward import align_rec
 from tadpole.server.scorer import (
+    EncodeJob,
     FrameTerms,
     ScoreJob,
     ScorerInfo,
     contrastive_draws,
     draw_batch_noise,
+    frame_index,
     scatter_draws,
+    score_grouped,
     split_terms,
+    window_draws,
 )
 
 MOCK_LATENT = (4, 8, 8)
 """Shape of the mock's per-frame "latent"."""
 
+Schedule = Literal["scaled_linear", "linear"]
 
-def _alphas_cumprod(num_train_timesteps: int = 1000) -> torch.Tensor:
-    """Stable Diffusion's scaled-linear schedule, cumulative alpha products (T,)."""
+
+def _alphas_cumprod(num_train_timesteps: int = 1000, schedule: Schedule = "scaled_linear"):
+    """Cumulative alpha products (T,): Stable Diffusion's scaled-linear or AnimateDiff's linear
+    betas (0.00085 .. 0.012)."""
+    if schedule == "linear":
+        betas = torch.linspace(0.00085, 0.012, num_train_timesteps, dtype=torch.float64)
+        return torch.cumprod(1.0 - betas, dim=0).float()
     betas = torch.linspace(0.00085**0.5, 0.012**0.5, num_train_timesteps) ** 2
     return torch.cumprod(1.0 - betas, dim=0)
 
@@ -59,11 +73,23 @@ def frame_latents(frames: np.ndarray) -> torch.Tensor:
 class MockScorer:
     """Deterministic fake noise predictions through the real reward math (no model)."""
 
-    def __init__(self, *, latency_s: float = 0.0, num_train_timesteps: int = 1000):
+    def __init__(
+        self,
+        *,
+        latency_s: float = 0.0,
+        num_train_timesteps: int = 1000,
+        schedule: Schedule = "scaled_linear",
+        kind: str = "mock",
+        max_window: int = 32,
+    ):
         self.latency_s = latency_s
-        self.alphas_cumprod = _alphas_cumprod(num_train_timesteps)
+        self.max_window = max_window
+        self.latent_shape = MOCK_LATENT
+        self.alphas_cumprod = _alphas_cumprod(num_train_timesteps, schedule)
+        self.encoded_frames = 0
+        """Frames encoded so far (benchmarks count them)."""
         self.info = ScorerInfo(
-            kind="mock",
+            kind=kind,
             model="mock",
             dtype="float32",
             device="cpu",
@@ -72,38 +98,68 @@ class MockScorer:
             num_train_timesteps=num_train_timesteps,
         )
 
+    def encode(self, jobs: Sequence[EncodeJob]) -> list[torch.Tensor]:
+        """Pooled frames as latents (deterministic: the seeds are not needed)."""
+        self.encoded_frames += sum(len(j.seeds) for j in jobs)
+        return [frame_latents(j.frames) for j in jobs]
+
     def score(self, jobs: Sequence[ScoreJob]) -> list[FrameTerms]:
-        """Fake eps_uncond/eps_cond for every draw of every job, then align/rec as for real."""
+        """Fake eps_uncond/eps_cond for every draw of every window, then align/rec as for real."""
         started = time.perf_counter()
-        t, eps, _ = draw_batch_noise(jobs, MOCK_LATENT, vae_sample=False)  # (M,), (M, 4, 8, 8)
-        z = torch.cat(
-            [frame_latents(j.frames).repeat_interleave(j.noise_samples, dim=0) for j in jobs]
-        )  # (M, 4, 8, 8)
-        p = self._patterns(jobs, [j.prompt for j in jobs])  # (M, 4, 8, 8)
-        s = 0.1 * (1.0 - self.alphas_cumprod[t]).sqrt().reshape(-1, 1, 1, 1)  # (M, 1, 1, 1)
-        jitter = 0.1 * eps.roll(1, dims=-1)  # seed-dependent, content-independent
-        eps_uncond = eps + s * (z + jitter)
-        eps_cond = eps + s * (0.5 * (z - p) + jitter)
-        align, rec = align_rec(eps, eps_uncond, eps_cond)
-        rec_negative = None
-        idx = contrastive_draws(jobs)
-        if len(idx):
-            negatives = [j for j in jobs if j.contrastive]
-            p_neg = self._patterns(negatives, [j.negative_prompt or "" for j in negatives])
-            eps_neg = eps[idx] + s[idx] * (0.5 * (z[idx] - p_neg) + jitter[idx])
-            _, rec_neg = align_rec(eps[idx], eps_uncond[idx], eps_neg)  # (M_neg,)
-            rec_negative = scatter_draws(rec_neg, idx, len(t))
-        terms = split_terms(jobs, align, rec, t, rec_negative)
+        terms = score_grouped(jobs, self._score_windows)
         if self.latency_s > 0:
             time.sleep(max(0.0, self.latency_s - (time.perf_counter() - started)))
         return terms
 
+    score_windows = score
+    """The same call, by the name video code used for windows of cached latents."""
+
+    def _score_windows(self, jobs: list[ScoreJob]) -> list[FrameTerms]:
+        """Jobs of one window length n."""
+        t, eps, _ = draw_batch_noise(jobs, MOCK_LATENT, vae_sample=False)  # (M,), (M n, 4, 8, 8)
+        z = torch.cat([window_draws(self._latents(j), j) for j in jobs])  # (M, n, 4, 8, 8)
+        eps = eps.reshape(z.shape)  # (M, n, 4, 8, 8)
+        motion = z - z.roll(1, dims=1)  # change from the previous frame (0 when n = 1)
+        p = self._patterns(jobs, [j.prompt for j in jobs])  # (M, 1, 4, 8, 8)
+        s = 0.1 * (1.0 - self.alphas_cumprod[t]).sqrt().reshape(-1, 1, 1, 1, 1)  # (M,1,1,1,1)
+        jitter = 0.1 * eps.roll(1, dims=-1)  # seed-dependent, content-independent
+        eps_uncond = eps + s * (z + jitter)
+        eps_cond = eps + s * (0.5 * (z - p) + 0.25 * motion + jitter)
+        align, rec = align_rec(eps.flatten(0, 1), eps_uncond.flatten(0, 1), eps_cond.flatten(0, 1))
+        rec_negative = None
+        idx = contrastive_draws(jobs)  # (M_neg,) window draws
+        if len(idx):
+            negatives = [j for j in jobs if j.contrastive]
+            p_neg = self._patterns(negatives, [j.negative_prompt or "" for j in negatives])
+            eps_neg = eps[idx] + s[idx] * (
+                0.5 * (z[idx] - p_neg) + 0.25 * motion[idx] + jitter[idx]
+            )
+            _, rec_neg = align_rec(
+                eps[idx].flatten(0, 1), eps_uncond[idx].flatten(0, 1), eps_neg.flatten(0, 1)
+            )  # (M_neg n,)
+            f = frame_index(idx, z.shape[1])  # (M_neg n,) their frame draws
+            rec_negative = scatter_draws(rec_neg, f, len(align))
+        return split_terms(jobs, align, rec, t, rec_negative)
+
+    def _latents(self, job: ScoreJob) -> torch.Tensor:
+        if job.latents is not None:
+            return job.latents.float()
+        assert job.frames is not None
+        return frame_latents(job.frames)
+
     @staticmethod
     def _patterns(jobs: Sequence[ScoreJob], prompts: Sequence[str]) -> torch.Tensor:
-        """Each job's prompt pattern repeated over its draws: (sum of n * K, 4, 8, 8)."""
+        """Each job's prompt pattern repeated over its window draws: (sum of W K, 1, 4, 8, 8)."""
         return torch.cat(
             [
-                prompt_pattern(p).expand(j.n * j.noise_samples, -1, -1, -1)
+                prompt_pattern(p).expand(j.draws, 1, -1, -1, -1)
                 for j, p in zip(jobs, prompts, strict=True)
             ]
         )
+
+
+def MockVideoScorer(*, latency_s: float = 0.0, max_window: int = 32) -> MockScorer:
+    """The mock for video windows: AnimateDiff's linear schedule, kind "video-mock"."""
+    return MockScorer(
+        latency_s=latency_s, schedule="linear", kind="video-mock", max_window=max_window
+    )

@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 
 DType = Literal["auto", "float32", "float16", "bfloat16"]
+
+WeightsVariant = Literal["auto", "default", "fp16"]
+"""Which weight files of a model folder to load: auto (the plain files, else the fp16
+variant when a part holds only `*.fp16.*` files), default (plain only) or fp16."""
+
+WEIGHTS_VARIANTS: tuple[str, ...] = ("auto", "default", "fp16")
 
 _DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
@@ -33,6 +39,109 @@ def resolve_dtype(dtype: DType, device: torch.device) -> torch.dtype:
     if dtype == "float16" and device.type == "cpu":
         raise ValueError("float16 on the CPU is not supported: use float32 (or bfloat16)")
     return _DTYPES[dtype]
+
+
+def check_device_dtype(device: str, dtype: str) -> tuple[torch.device, torch.dtype]:
+    """The device and dtype a scorer will use, or ValueError naming the bad choice.
+
+    Called by entry points before anything slow (binding a port, loading weights).
+    """
+    try:
+        resolved = resolve_device(device)
+    except RuntimeError as e:  # torch's "Invalid device string" / "Expected one of cpu, ..."
+        raise ValueError(f"device {device!r} is not a device: {e}") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: no CUDA device here; use cpu (or auto)")
+    if resolved.type == "cuda" and resolved.index is not None:
+        if resolved.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"device {device!r}: there are {torch.cuda.device_count()} CUDA devices"
+            )
+    if resolved.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r}: only cpu and cuda devices are supported")
+    return resolved, resolve_dtype(dtype, resolved)  # type: ignore[arg-type]
+
+
+_WEIGHT_SUFFIXES = (".safetensors", ".bin", ".safetensors.index.json", ".bin.index.json")
+
+
+def _variant_of(name: str) -> str | None:
+    """A weight file's variant: "fp16" for model.fp16.safetensors, None for model.safetensors."""
+    stem = next(name[: -len(s)] for s in _WEIGHT_SUFFIXES[::-1] if name.endswith(s))
+    stem = stem.split("-0")[0]  # shards: model-00001-of-00002
+    return stem.rsplit(".", 1)[1] if "." in stem else None
+
+
+def weights_variant(part: Path, variant: WeightsVariant = "auto") -> str | None:
+    """The `variant=` to load a model part's folder (unet/, vae/, ...) with: None or "fp16".
+
+    auto: the plain weight files if there are any, else the fp16 variant if that is all the
+    part holds (SD downloads often hold only `*.fp16.safetensors`). ModelNotFoundError when
+    the chosen files are not there, naming what is.
+    """
+    if variant not in WEIGHTS_VARIANTS:
+        raise ValueError(
+            f"weights variant must be one of {', '.join(WEIGHTS_VARIANTS)}; got {variant!r}"
+        )
+    if not part.is_dir():
+        return None if variant != "fp16" else "fp16"  # from_pretrained names what is missing
+    weights = sorted(f.name for f in part.iterdir() if f.name.endswith(_WEIGHT_SUFFIXES))
+    fp16 = [n for n in weights if _variant_of(n) == "fp16"]
+    plain = [n for n in weights if _variant_of(n) is None]
+    if variant == "auto":
+        variant = "fp16" if fp16 and not plain else "default"
+    chosen = fp16 if variant == "fp16" else plain
+    if weights and not chosen:
+        raise ModelNotFoundError(
+            f"{part} has no {'fp16-variant' if variant == 'fp16' else 'plain'} weight files "
+            f"(it holds {', '.join(weights)}); pass weights variant "
+            f"{'default' if variant == 'fp16' else 'fp16'} or auto"
+        )
+    return "fp16" if variant == "fp16" else None
+
+
+def load_part(
+    cls: Any,
+    path: Path,
+    subfolder: str | None,
+    dtype: torch.dtype,
+    variant: WeightsVariant = "auto",
+    **kwargs: Any,
+) -> Any:
+    """`cls.from_pretrained` of one part of a local model folder, local files only.
+
+    Loads the weights variant `weights_variant` picks (an fp16 snapshot is upcast to `dtype`
+    on load), and turns a missing or unreadable file into ModelNotFoundError naming it.
+    """
+    part = path / subfolder if subfolder else path
+    chosen = weights_variant(part, variant)
+    if subfolder:
+        kwargs["subfolder"] = subfolder
+    try:
+        return cls.from_pretrained(
+            path,
+            local_files_only=True,
+            torch_dtype=dtype,
+            variant=chosen,
+            **kwargs,
+        )
+    except OSError as e:  # diffusers and transformers: "no file named ..."
+        raise ModelNotFoundError(f"cannot load {part}: {e}") from None
+
+
+def check_prompt_tokens(tokenizer: Any, prompt: str) -> None:
+    """ValueError with the count if `prompt` has more tokens than the text encoder takes.
+
+    CLIP takes 77 tokens, start and end included; diffusers and the authors' code cut a
+    longer prompt silently, so its end would not count. Refused here instead.
+    """
+    limit = int(tokenizer.model_max_length)
+    count = len(tokenizer(prompt, truncation=False).input_ids)  # with start and end tokens
+    if count > limit:
+        raise ValueError(
+            f"prompt is {count} tokens long; the text encoder takes {limit} (start and end "
+            f"included): shorten it by {count - limit} tokens"
+        )
 
 
 def hf_cache_dir() -> str:

@@ -1,8 +1,11 @@
-"""Validation of score requests, shared by every protocol (gRPC now, HTTP alongside).
+"""Validation of scoring requests, shared by every protocol (gRPC, HTTP) and both services.
 
-A protocol shell decodes its body into plain values and calls `parse_score_request`, which
-returns a `ScoreJob` or raises `InvalidRequest` with a one-line reason. Nothing is silently
-corrected.
+A protocol shell decodes its body into plain values and calls `parse_score_request` (images),
+which returns a `ScoreJob` or raises `InvalidRequest` with a one-line reason. The reward
+parameters every call shares (noise range, weights, noise samples, variant, negative prompt)
+are validated by `parse_reward_params`, for images here and for video sessions and clips by
+`tadpole.server.video_service`; `reward_values` reads them off any wire message. Nothing is
+silently corrected.
 """
 
 from __future__ import annotations
@@ -10,20 +13,18 @@ from __future__ import annotations
 import math
 import secrets
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
+from tadpole.common.status import InvalidRequest as InvalidRequest
 from tadpole.server.reward import DEFAULT_VARIANT, VARIANTS, W_ALIGN, W_REC, RewardVariant
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
 from tadpole.wire import WireError, decode_frames
 
 MAX_WEIGHT = 1e6
 """Largest accepted w_align / w_rec."""
-
-
-class InvalidRequest(ValueError):
-    """A request that cannot be scored as sent; the message is one line, fit for a client."""
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,8 @@ def _check_weight(name: str, value: float | None, default: float) -> float:
     return float(value)
 
 
-def _check_prompt(name: str, prompt: str, limits: Limits) -> str:
+def check_prompt(name: str, prompt: str, limits: Limits) -> str:
+    """The prompt, or InvalidRequest if it is blank or too long."""
     if not prompt or not prompt.strip():
         raise InvalidRequest(f"{name} is empty")
     if len(prompt) > limits.max_prompt_chars:
@@ -82,12 +84,100 @@ def _check_variant(
         negative_prompt = negative_prompt or defaults.negative_prompt
         if not negative_prompt:
             raise InvalidRequest("the contrastive variant needs a negative_prompt")
-        return chosen, _check_prompt("negative_prompt", negative_prompt, limits)
+        return chosen, check_prompt("negative_prompt", negative_prompt, limits)
     if negative_prompt:
         raise InvalidRequest(
             f"negative_prompt is only used by the contrastive variant, not {chosen!r}"
         )
     return chosen, None
+
+
+@dataclass(frozen=True)
+class RewardParams:
+    """Validated reward parameters, the server's defaults filled in (ScoreJob's fields)."""
+
+    noise_range: tuple[int, int]
+    w_align: float
+    w_rec: float
+    noise_samples: int
+    variant: RewardVariant
+    negative_prompt: str | None
+
+
+def parse_reward_params(
+    *,
+    noise_range: tuple[int, int] | None,
+    w_align: float | None,
+    w_rec: float | None,
+    noise_samples: int,
+    variant: str | None,
+    negative_prompt: str | None,
+    limits: Limits,
+    defaults: Defaults,
+    num_train_timesteps: int,
+) -> RewardParams:
+    """Plain reward-parameter values -> RewardParams, or InvalidRequest with the reason.
+
+    Unset is None (0 for noise_samples, None or "" for variant and negative_prompt) and takes
+    the default. Every protocol and both services (images, video windows) validate here.
+    """
+    chosen, negative = _check_variant(variant, negative_prompt, limits, defaults)
+    if noise_range is None:
+        noise_range = defaults.noise_range
+    low, high = int(noise_range[0]), int(noise_range[1])
+    if not 0 <= low < high <= num_train_timesteps:
+        raise InvalidRequest(
+            f"noise_range [{low}, {high}) must satisfy 0 <= low < high <= {num_train_timesteps}"
+        )
+    if noise_samples == 0:
+        noise_samples = defaults.noise_samples
+    if not 1 <= noise_samples <= limits.max_noise_samples:
+        raise InvalidRequest(
+            f"noise_samples must be in [1, {limits.max_noise_samples}], got {noise_samples}"
+        )
+    return RewardParams(
+        noise_range=(low, high),
+        w_align=_check_weight("w_align", w_align, defaults.w_align),
+        w_rec=_check_weight("w_rec", w_rec, defaults.w_rec),
+        noise_samples=int(noise_samples),
+        variant=chosen,
+        negative_prompt=negative,
+    )
+
+
+def reward_values(message: Any) -> dict[str, Any]:
+    """A wire message's reward parameters as plain values for `parse_reward_params`.
+
+    ScoreRequest, VideoStart and ScoreClipRequest carry them in `params` (a RewardParams
+    message, newer clients) or in their own older fields (older clients); each parameter is
+    read from whichever sets it, and one set in both places is refused.
+    """
+    inner = _plain_reward_values(message.params) if message.HasField("params") else None
+    return merge_reward_values(_plain_reward_values(message), inner)
+
+
+def merge_reward_values(own: dict[str, Any], params: dict[str, Any] | None) -> dict[str, Any]:
+    """A request's older reward fields merged with its `params` ones (either may be unset)."""
+    if params is None:
+        return own
+    for name, value in params.items():
+        if value not in (None, 0) and own[name] not in (None, 0):
+            raise InvalidRequest(f"{name} is set both in params and in the older field")
+    return {name: own[name] if params[name] in (None, 0) else params[name] for name in own}
+
+
+def _plain_reward_values(m: Any) -> dict[str, Any]:
+    fields = m.DESCRIPTOR.fields_by_name
+    return {
+        "noise_range": (m.noise_range.low, m.noise_range.high)
+        if m.HasField("noise_range")
+        else None,
+        "w_align": m.w_align if m.HasField("w_align") else None,
+        "w_rec": m.w_rec if m.HasField("w_rec") else None,
+        "noise_samples": int(m.noise_samples) if "noise_samples" in fields else 0,
+        "variant": (m.variant or None) if "variant" in fields else None,
+        "negative_prompt": (m.negative_prompt or None) if "negative_prompt" in fields else None,
+    }
 
 
 def parse_score_request(
@@ -112,8 +202,18 @@ def parse_score_request(
     `variant` None or "" means the server default; `negative_prompt` None or "" means none.
     `timestep_seeds` empty means each frame's noise levels come from its own seed.
     """
-    _check_prompt("prompt", prompt, limits)
-    chosen, negative = _check_variant(variant, negative_prompt, limits, defaults)
+    check_prompt("prompt", prompt, limits)
+    params = parse_reward_params(
+        noise_range=noise_range,
+        w_align=w_align,
+        w_rec=w_rec,
+        noise_samples=noise_samples,
+        variant=variant,
+        negative_prompt=negative_prompt,
+        limits=limits,
+        defaults=defaults,
+        num_train_timesteps=num_train_timesteps,
+    )
     try:
         batch = decode_frames(
             frames, shape, max_frames=limits.max_request_frames, max_side=limits.max_frame_side
@@ -132,28 +232,10 @@ def parse_score_request(
         raise InvalidRequest(
             f"{len(timestep_seeds)} timestep_seeds for {n} frames: send none or one per frame"
         )
-    if noise_range is None:
-        noise_range = defaults.noise_range
-    low, high = int(noise_range[0]), int(noise_range[1])
-    if not 0 <= low < high <= num_train_timesteps:
-        raise InvalidRequest(
-            f"noise_range [{low}, {high}) must satisfy 0 <= low < high <= {num_train_timesteps}"
-        )
-    if noise_samples == 0:
-        noise_samples = defaults.noise_samples
-    if not 1 <= noise_samples <= limits.max_noise_samples:
-        raise InvalidRequest(
-            f"noise_samples must be in [1, {limits.max_noise_samples}], got {noise_samples}"
-        )
     return ScoreJob(
         frames=batch,
         prompt=prompt,
         seeds=seed_array,
-        noise_range=(low, high),
-        w_align=_check_weight("w_align", w_align, defaults.w_align),
-        w_rec=_check_weight("w_rec", w_rec, defaults.w_rec),
-        noise_samples=int(noise_samples),
-        variant=chosen,
-        negative_prompt=negative,
+        **asdict(params),
         timestep_seeds=np.asarray(timestep_seeds, dtype=np.uint64) if len(timestep_seeds) else None,
     )

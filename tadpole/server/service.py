@@ -9,7 +9,6 @@ is optional (`tadpole.server.auth`); health and reflection stay open.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import threading
 import time
@@ -24,10 +23,11 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
 from tadpole.common.serve_config import ServeConfig
+from tadpole.common.status import NotReady, abort, deadline_of, time_left
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.auth import TokenInterceptor, server_credentials
-from tadpole.server.batcher import DeadlineExpired, DynamicBatcher, QueueFull
-from tadpole.server.requests import InvalidRequest, parse_score_request
+from tadpole.server.batcher import DynamicBatcher
+from tadpole.server.requests import InvalidRequest, parse_score_request, reward_values
 from tadpole.server.scorer import FrameTerms, ScoreJob, Scorer
 from tadpole.server.transport import Admission, SafeParseInterceptor
 from tadpole.server.video_service import (
@@ -53,9 +53,6 @@ SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
 
 STOP_BOUND_S = 2.0
 """How long `RewardServer.stop` waits past its grace period for grpcio to confirm."""
-
-NO_DEADLINE_S = 1e8
-"""gRPC reports a call without a deadline as ~infinite time left; beyond this means none."""
 
 
 def build_scorer(config: ServeConfig) -> Scorer:
@@ -152,17 +149,7 @@ class ScoringCore:
         between them (`DynamicBatcher.submit_parts`).
         """
         per_part = max(1, self.config.max_batch // job.noise_samples)  # frames per model call
-        parts = [
-            dataclasses.replace(
-                job,
-                frames=job.frames[i : i + per_part],
-                seeds=job.seeds[i : i + per_part],
-                timestep_seeds=(
-                    None if job.timestep_seeds is None else job.timestep_seeds[i : i + per_part]
-                ),
-            )
-            for i in range(0, job.n, per_part)
-        ]
+        parts = job.split(per_part)
         sizes = [p.n * p.noise_samples for p in parts]
         return self.batcher.submit_parts(parts, sizes, join_terms, deadline=deadline)
 
@@ -220,7 +207,7 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
     def _core(self, context: grpc.ServicerContext) -> ScoringCore:
         core = self._ready()
         if core is None:
-            context.abort(grpc.StatusCode.UNAVAILABLE, "the model is still loading; retry")
+            abort(context, NotReady("the model is still loading"))
         assert core is not None
         return core
 
@@ -258,38 +245,21 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
                 frames=request.frames,
                 shape=list(request.shape),
                 seeds=list(request.seeds),
-                noise_range=(
-                    (request.noise_range.low, request.noise_range.high)
-                    if request.HasField("noise_range")
-                    else None
-                ),
-                w_align=request.w_align if request.HasField("w_align") else None,
-                w_rec=request.w_rec if request.HasField("w_rec") else None,
-                noise_samples=request.noise_samples,
-                variant=request.variant,
-                negative_prompt=request.negative_prompt,
                 timestep_seeds=list(request.timestep_seeds),
+                **reward_values(request),  # RewardParams, or the older fields 5 to 10
             )
         except InvalidRequest as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        remaining = context.time_remaining()
-        if remaining is not None and remaining > NO_DEADLINE_S:  # no deadline: ~infinite
-            remaining = None
-        deadline = None if remaining is None else time.monotonic() + remaining
+            abort(context, e)
+        deadline = deadline_of(context)
         try:
             future = core.submit(job, deadline)
-        except QueueFull as e:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{e}; retry with backoff")
+        except Exception as e:  # QueueFull, BatcherClosed: the status table says which status
+            abort(context, e)
         context.add_callback(future.cancel)  # client gone: drop the work if not started
         try:
-            terms = future.result(timeout=remaining)
-        except (DeadlineExpired, futures.TimeoutError):
-            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed before scoring")
-        except futures.CancelledError:
-            context.abort(grpc.StatusCode.CANCELLED, "cancelled")
+            terms = future.result(timeout=time_left(deadline))
         except Exception as e:
-            log.exception("scoring failed")
-            context.abort(grpc.StatusCode.INTERNAL, f"scoring failed: {type(e).__name__}")
+            abort(context, e)
         return reward_pb2.ScoreResponse(
             rewards=terms.reward.tolist(),
             align=terms.align.tolist(),

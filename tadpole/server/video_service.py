@@ -18,7 +18,6 @@ The servicer is attached to any grpc.server with `add_video_service(server, read
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import secrets
 import threading
@@ -26,17 +25,27 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent import futures
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
 
 import grpc
 import numpy as np
 import torch
 
 from tadpole.common.serve_config import VideoServeConfig
+from tadpole.common.status import SessionLimit as SessionLimit
+from tadpole.common.status import abort, deadline_of
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
-from tadpole.server.batcher import BatcherClosed, DeadlineExpired, DynamicBatcher, QueueFull
-from tadpole.server.requests import MAX_WEIGHT, InvalidRequest, Limits
+from tadpole.server.batcher import DynamicBatcher
+from tadpole.server.requests import (
+    Defaults,
+    InvalidRequest,
+    Limits,
+    check_prompt,
+    parse_reward_params,
+    reward_values,
+)
+from tadpole.server.reward import DEFAULT_VARIANT, RewardVariant
 from tadpole.server.scorer import FrameTerms, ScoreJob, ScorerInfo
 from tadpole.server.transport import Admission, is_unparseable, unparseable_reason
 from tadpole.server.video import (
@@ -48,7 +57,7 @@ from tadpole.server.video import (
     score_episode,
     window_seed,
 )
-from tadpole.server.windows import SlidingWindowReward, Window
+from tadpole.server.windows import ALIGNMENTS, Alignment, SlidingWindowReward, Window
 from tadpole.wire import WireError, decode_frames
 
 log = logging.getLogger("tadpole.server.video")
@@ -80,10 +89,6 @@ def build_video_scorer(
 # -- sessions ----------------------------------------------------------------------------------
 
 
-class SessionLimit(RuntimeError):
-    """Every session slot is taken."""
-
-
 @dataclass(frozen=True)
 class SessionParams:
     """A validated start message."""
@@ -93,9 +98,27 @@ class SessionParams:
     stride: int
     seed: int
     episode_length: int | None
+    """Steps, when known."""
     noise_range: tuple[int, int]
     w_align: float
     w_rec: float
+    noise_samples: int = 1
+    variant: RewardVariant = DEFAULT_VARIANT
+    negative_prompt: str | None = None
+    alignment: Alignment = "step"
+    """Which frame is which step (`tadpole.server.windows`); "step" when a start names none."""
+
+    @property
+    def reward(self) -> dict[str, Any]:
+        """The reward parameters, as ScoreJob's keyword arguments."""
+        return {
+            "noise_range": self.noise_range,
+            "w_align": self.w_align,
+            "w_rec": self.w_rec,
+            "noise_samples": self.noise_samples,
+            "variant": self.variant,
+            "negative_prompt": self.negative_prompt,
+        }
 
 
 @dataclass
@@ -155,6 +178,8 @@ class SessionStore:
                     params.episode_length,
                     w_align=params.w_align,
                     w_rec=params.w_rec,
+                    variant=params.variant,
+                    alignment=params.alignment,
                 ),
                 latents=deque(maxlen=params.n),
                 last_active=self.clock(),
@@ -279,13 +304,32 @@ class VideoCore:
         noise_range: tuple[int, int] | None,
         w_align: float | None,
         w_rec: float | None,
+        noise_samples: int = 0,
+        variant: str | None = None,
+        negative_prompt: str | None = None,
+        alignment: str | None = None,
     ) -> SessionParams:
-        """Plain start values -> SessionParams, or InvalidRequest saying why not."""
-        if not prompt or not prompt.strip():
-            raise InvalidRequest("prompt is empty")
-        if len(prompt) > self.limits.max_prompt_chars:
+        """Plain start values -> SessionParams, or InvalidRequest saying why not.
+
+        The reward parameters are validated as for images (`parse_reward_params`), against
+        the video defaults; `alignment` None or "" is "step" (what older clients send).
+        """
+        check_prompt("prompt", prompt, self.limits)
+        reward = parse_reward_params(
+            noise_range=noise_range,
+            w_align=w_align,
+            w_rec=w_rec,
+            noise_samples=noise_samples,
+            variant=variant,
+            negative_prompt=negative_prompt,
+            limits=self.limits,
+            defaults=self.defaults,
+            num_train_timesteps=self.scorer.info.num_train_timesteps,
+        )
+        aligned = alignment or "step"
+        if aligned not in ALIGNMENTS:
             raise InvalidRequest(
-                f"prompt has {len(prompt)} characters; the limit is {self.limits.max_prompt_chars}"
+                f"alignment must be one of {', '.join(ALIGNMENTS)}; got {aligned!r}"
             )
         if not 1 <= window <= self.max_window:
             raise InvalidRequest(f"window n must be in [1, {self.max_window}], got {window}")
@@ -299,21 +343,22 @@ class VideoCore:
                 f"episode_length {episode_length} exceeds the limit of "
                 f"{self.config.video_max_episode_frames} frames"
             )
-        low, high = noise_range or self.config.video_noise_range
-        t_max = self.scorer.info.num_train_timesteps
-        if not 0 <= low < high <= t_max:
-            raise InvalidRequest(
-                f"noise_range [{low}, {high}) must satisfy 0 <= low < high <= {t_max}"
-            )
         return SessionParams(
             prompt=prompt,
             n=int(window),
             stride=int(stride),
             seed=int(seed) if seed is not None else secrets.randbits(64),
             episode_length=int(episode_length) or None,
-            noise_range=(int(low), int(high)),
-            w_align=_weight("w_align", w_align, self.config.video_w_align),
-            w_rec=_weight("w_rec", w_rec, self.config.video_w_rec),
+            alignment=aligned,  # type: ignore[arg-type]  # checked above
+            **asdict(reward),
+        )
+
+    @property
+    def defaults(self) -> Defaults:
+        """What a video start or clip gets for the reward parameters it leaves unset."""
+        c = self.config
+        return Defaults(
+            noise_range=c.video_noise_range, w_align=c.video_w_align, w_rec=c.video_w_rec
         )
 
     def open(self, params: SessionParams, cancel: Callable[[], object] | None = None):
@@ -342,7 +387,9 @@ class VideoCore:
             raise InvalidRequest(
                 f"frame {k} is {shape[0]}x{shape[1]}; this session's frames are {h}x{w}"
             )
-        limit = session.params.episode_length or self.config.video_max_episode_frames
+        limit = self.config.video_max_episode_frames
+        if session.params.episode_length:  # in frames: one more with the reset frame
+            limit = session.params.episode_length + session.agg.offset
         if k >= limit:
             what = "episode_length" if session.params.episode_length else "the server's limit"
             raise InvalidRequest(f"frame {k} is one too many: {what} is {limit} frames")
@@ -379,11 +426,9 @@ class VideoCore:
         for w in windows:
             cached = list(session.latents)[-w.length :]
             latents = torch.stack(cached)  # (length, C, h, w)
-            job = WindowJob(
-                latents, p.prompt, window_seed(p.seed, w.stop), p.noise_range, p.w_align, p.w_rec
-            )
+            job = WindowJob(latents, p.prompt, window_seed(p.seed, w.stop), **p.reward)
             terms = scorer.score([job])[0]
-            session.agg.add_terms(w, terms.align, terms.rec)
+            session.agg.add_terms(w, terms.align, terms.rec, terms.rec_negative)
 
     def score_clip(
         self, frames: np.ndarray, params: SessionParams, deadline: float | None = None
@@ -397,9 +442,8 @@ class VideoCore:
             params.n,
             params.stride,
             params.seed,
-            noise_range=params.noise_range,
-            w_align=params.w_align,
-            w_rec=params.w_rec,
+            **params.reward,
+            alignment=params.alignment,
             encode_chunk=self.config.video_encode_batch,
         )
 
@@ -413,14 +457,6 @@ class VideoCore:
         self.closing.set()
         self.encoder.close()
         self.windows.close()
-
-
-def _weight(name: str, value: float | None, default: float) -> float:
-    if value is None:
-        return default
-    if not math.isfinite(value) or not 0.0 <= value <= MAX_WEIGHT:
-        raise InvalidRequest(f"{name} must be finite and in [0, {MAX_WEIGHT:g}], got {value}")
-    return float(value)
 
 
 # -- the gRPC shell ----------------------------------------------------------------------------
@@ -491,14 +527,6 @@ def _noise_range(msg) -> tuple[int, int] | None:
 
 def _opt(msg, name: str):
     return getattr(msg, name) if msg.HasField(name) else None
-
-
-def _deadline(context: grpc.ServicerContext) -> float | None:
-    """The call's deadline as a time.monotonic() instant; None when it has none."""
-    remaining = context.time_remaining()
-    if remaining is None or remaining > 1e7:  # no deadline reads as "practically forever"
-        return None
-    return time.monotonic() + remaining
 
 
 def _steps(finals: list[tuple[int, float]]) -> dict:
@@ -606,11 +634,11 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                         session,
                         message.frame.frame,
                         list(message.frame.shape),
-                        _deadline(context),
+                        deadline_of(context),
                     )
                     yield video_pb2.VideoResponse(frames=session.agg.frames, **_steps(finals))
                 elif kind == "end":
-                    finals = self._call(context, core.finish, session, _deadline(context))
+                    finals = self._call(context, core.finish, session, deadline_of(context))
                     yield video_pb2.VideoResponse(
                         frames=session.agg.frames, done=True, **_steps(finals)
                     )
@@ -633,9 +661,8 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 stride=start.stride,
                 seed=_opt(start, "seed"),
                 episode_length=start.episode_length,
-                noise_range=_noise_range(start),
-                w_align=_opt(start, "w_align"),
-                w_rec=_opt(start, "w_rec"),
+                alignment=start.alignment,
+                **reward_values(start),
             )
         except InvalidRequest as e:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
@@ -647,20 +674,11 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
         return session
 
     def _call(self, context: grpc.ServicerContext, fn, *args):
-        """Run a core step, mapping its failures to one-line statuses."""
+        """Run a core step, mapping its failures through the status table."""
         try:
             return fn(*args)
-        except InvalidRequest as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        except QueueFull as e:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{e}; retry with backoff")
-        except (DeadlineExpired, futures.TimeoutError):
-            context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "deadline passed before scoring")
-        except BatcherClosed:
-            context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
         except Exception as e:
-            log.exception("video scoring failed")
-            context.abort(grpc.StatusCode.INTERNAL, f"scoring failed: {type(e).__name__}")
+            abort(context, e)
 
     def ScoreClip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
         core = self._core(context)
@@ -694,15 +712,14 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 stride=request.stride,
                 seed=_opt(request, "seed"),
                 episode_length=0,
-                noise_range=_noise_range(request),
-                w_align=_opt(request, "w_align"),
-                w_rec=_opt(request, "w_rec"),
+                alignment=request.alignment,
+                **reward_values(request),
             )
         except WireError as e:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
         except InvalidRequest as e:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        result = self._call(context, core.score_clip, frames, params, _deadline(context))
+        result = self._call(context, core.score_clip, frames, params, deadline_of(context))
         return video_pb2.ScoreClipResponse(
             rewards=result.rewards.tolist(), seed=params.seed, windows=len(result.windows)
         )
@@ -717,6 +734,15 @@ def _started(p: SessionParams) -> video_pb2.VideoStarted:
         noise_range=reward_pb2.NoiseRange(low=p.noise_range[0], high=p.noise_range[1]),
         w_align=p.w_align,
         w_rec=p.w_rec,
+        params=reward_pb2.RewardParams(
+            noise_range=reward_pb2.NoiseRange(low=p.noise_range[0], high=p.noise_range[1]),
+            w_align=p.w_align,
+            w_rec=p.w_rec,
+            noise_samples=p.noise_samples,
+            variant=p.variant,
+            negative_prompt=p.negative_prompt or "",
+        ),
+        alignment=p.alignment,
     )
 
 
