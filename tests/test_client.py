@@ -301,3 +301,30 @@ def test_reward_variants_pass_through_and_split(serve):
     np.testing.assert_allclose(
         contrastive.rewards, symlog(200 * (contrastive.rec - contrastive.rec_negative)), rtol=1e-4
     )
+
+
+class FailingScorer(CountingScorer):
+    """Stands in for a scorer with a deterministic bug: counts each call, then raises."""
+
+    def score(self, jobs):
+        super().score(jobs)
+        raise RuntimeError("a deterministic scorer bug")
+
+
+def test_a_server_failure_is_not_retried_and_retry_false_fails_fast(serve, frames):
+    """One retry layer, transient codes only: INTERNAL reaches the caller after ONE call; with
+    `retry=False` (the actor's client) a call to nothing fails at once with UNAVAILABLE
+    instead of waiting for a server."""
+    scorer = FailingScorer()
+    server = serve(scorer_factory=lambda: scorer)
+    with RewardClient(address(server), timeout_s=10) as client:
+        with pytest.raises(grpc.RpcError) as e:
+            client.score(frames[:1], PROMPT, [1])
+    assert e.value.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.OK)
+    assert scorer.requests == 1
+    dead = f"127.0.0.1:{server.port}"
+    server.stop(0)
+    with RewardClient(dead, timeout_s=30, retry=False) as client:
+        with pytest.raises(grpc.RpcError) as e:
+            client.score(frames[:1], PROMPT, [1])
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE  # not DEADLINE_EXCEEDED: no waiting
