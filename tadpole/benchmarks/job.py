@@ -111,9 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         wall = time.time() - started
         stop.set()
         sampler.join()
-        if proc.returncode != 0:
-            print(proc.stdout[-3000:], proc.stderr[-3000:], sep="\n")
-            return proc.returncode
+        if proc.returncode != 0:  # still report the phases it got through
+            print(proc.stdout[-2000:], proc.stderr[-2000:], sep="\n")
+            print(f"(tadpole run exited with code {proc.returncode}; figures for what ran)")
+        if not (run_dir / "metrics.csv").exists():
+            return proc.returncode or 1
         learner = json.loads((run_dir / "learner.json").read_text())
         with open(run_dir / "metrics.csv", newline="") as f:
             rows = list(csv.DictReader(f))
