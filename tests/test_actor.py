@@ -235,7 +235,17 @@ def replay(episodes: list[Episode], cfg: ActorConfig) -> None:
                     process.reward_seed(cfg.seed, cfg.actor_id, ep.episode, t, 0)
                     for t in range(ep.steps)
                 ]
-                job = ScoreJob(np.stack(frames), ep.prompt, np.array(seeds, np.uint64))
+                episode_t = process.timestep_seed(cfg.seed, cfg.actor_id, ep.episode)
+                job = ScoreJob(
+                    np.stack(frames),
+                    ep.prompt,
+                    np.array(seeds, np.uint64),
+                    timestep_seeds=(  # the actor's default: one noise level t per episode
+                        np.full(ep.steps, episode_t, np.uint64)
+                        if cfg.noise_level == "episode"
+                        else None
+                    ),
+                )
                 expected = scorer.score([job])[0].reward
                 np.testing.assert_allclose(ep.text_reward, expected, rtol=1e-5, atol=1e-6)
                 np.testing.assert_allclose(ep.view_rewards[:, 0], ep.text_reward)

@@ -74,7 +74,7 @@ def check_exactly_once(run_dir: Path) -> list:
 def check_rewards_are_the_servers(ep) -> None:
     """Replay the episode in MuJoCo, re-render it, and score it: the stored rewards match."""
     from tadpole.actor.envs import make_env
-    from tadpole.actor.process import reward_seed
+    from tadpole.actor.process import reward_seed, timestep_seed
     from tadpole.runner import default_action_repeat
     from tadpole.server.mock import MockScorer
     from tadpole.server.scorer import ScoreJob
@@ -96,7 +96,9 @@ def check_rewards_are_the_servers(ep) -> None:
         [reward_seed(0, ep.actor_id, ep.episode, t, 0) for t in range(ep.steps)],  # actor-0: seed 0
         np.uint64,
     )
-    terms = MockScorer().score([ScoreJob(np.stack(frames), ep.prompt, seeds)])[0]
+    episode_t = np.full(ep.steps, timestep_seed(0, ep.actor_id, ep.episode), np.uint64)
+    job = ScoreJob(np.stack(frames), ep.prompt, seeds, timestep_seeds=episode_t)  # one t/episode
+    terms = MockScorer().score([job])[0]
     np.testing.assert_allclose(ep.text_reward, terms.reward, rtol=1e-5, atol=1e-6)
 
 

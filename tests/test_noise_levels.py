@@ -122,3 +122,97 @@ def test_http_takes_timestep_seeds_as_grpc_does(serve, frames) -> None:
     assert got.json()["timesteps"] == expected.timesteps.tolist()
     np.testing.assert_allclose(got.json()["rewards"], expected.rewards, rtol=0, atol=0)
     assert bad.status_code == 422 and "1 timestep_seeds for 4 frames" in bad.text
+
+
+# --- the actor ------------------------------------------------------------------------------
+
+
+class _Unavailable(grpc.RpcError):
+    """A transient reward-server failure (the mock stands in for a server restart)."""
+
+    def code(self) -> grpc.StatusCode:
+        return grpc.StatusCode.UNAVAILABLE
+
+    def details(self) -> str:
+        return "the reward server is restarting"
+
+
+class _Recorder:
+    """`InProcessScorer(MockScorer())` that records every call; it can fail some calls once."""
+
+    def __init__(self, fail_calls: frozenset[int] = frozenset()) -> None:
+        from tadpole.common.scoring import InProcessScorer
+        from tadpole.server.mock import MockScorer
+
+        self.inner = InProcessScorer(MockScorer())
+        self.calls: list[tuple[list[int], dict, np.ndarray, np.ndarray]] = []
+        self.fail_calls, self.attempts = fail_calls, 0
+
+    def score(self, frames, prompt, seeds=None, **options):
+        self.attempts += 1
+        if self.attempts in self.fail_calls:
+            raise _Unavailable()
+        result = self.inner.score(frames, prompt, seeds, **options)
+        self.calls.append((list(seeds), options, result.timesteps, result.rewards))
+        return result
+
+
+def _run_actor(tmp_path, scorer: _Recorder, **overrides) -> list:
+    from tadpole.actor import process
+    from tadpole.actor.config import ActorConfig
+
+    out = tmp_path / f"episodes-{len(list(tmp_path.iterdir()))}.msgpack"
+    settings = dict(
+        env="cartpole-swingup",
+        learner="none",
+        output=str(out),
+        num_envs=2,
+        seed=3,
+        render_size=32,
+        render_quality="fast",
+        max_steps=6,
+        episodes=4,
+        eval_dir="",
+        backoff_initial_s=0.01,
+        backoff_max_s=0.02,
+    )
+    cfg = ActorConfig(**{**settings, **overrides})
+    assert process.Actor(cfg, scorer=scorer).run() == 0
+    return list(process.read_episodes(out))
+
+
+def test_the_actor_scores_each_episode_at_one_t_and_per_frame_as_an_option(tmp_path) -> None:
+    from tadpole.actor.process import timestep_seed
+
+    scorer = _Recorder()
+    episodes = _run_actor(tmp_path, scorer)
+    t_of: dict[int, set[int]] = {}
+    for _, options, timesteps, _ in scorer.calls:
+        assert options["noise_range"] == (400, 500)  # the task's range
+        for ts_seed, t in zip(options["timestep_seeds"], timesteps.tolist(), strict=True):
+            t_of.setdefault(ts_seed, set()).add(t)
+    assert set(t_of) == {timestep_seed(3, "actor-0", e) for e in range(4)}  # one per episode
+    assert all(len(ts) == 1 for ts in t_of.values())  # every frame of an episode: one t
+    assert len({next(iter(ts)) for ts in t_of.values()}) > 1  # episodes differ
+
+    per_frame = _Recorder()
+    _run_actor(tmp_path, per_frame, noise_level="frame")
+    assert all("timestep_seeds" not in options for _, options, _, _ in per_frame.calls)
+    env0_first_episode = [timesteps[0] for _, _, timesteps, _ in per_frame.calls[:6]]
+    assert len(set(env0_first_episode)) > 1  # t drawn per frame
+
+    fixed = _Recorder()
+    _run_actor(tmp_path, fixed, noise_range=(450, 451), episodes=2)
+    assert {t for _, _, timesteps, _ in fixed.calls for t in timesteps.tolist()} == {450}
+    assert len(episodes) == 4
+
+
+def test_a_retried_step_gets_identical_rewards_with_one_t_per_episode(tmp_path) -> None:
+    calm = _run_actor(tmp_path, _Recorder())
+    flaky = _Recorder(fail_calls=frozenset({2, 5, 6, 11}))  # some steps fail, then succeed
+    retried = _run_actor(tmp_path, flaky)
+    assert flaky.attempts == len(flaky.calls) + 4
+    assert [e.episode for e in retried] == [e.episode for e in calm]
+    for a, b in zip(calm, retried, strict=True):
+        np.testing.assert_array_equal(a.text_reward, b.text_reward)
+        np.testing.assert_array_equal(a.action, b.action)

@@ -69,6 +69,17 @@ class ActorConfig:
     action_repeat: int | None = field(
         default=None, metadata={"help": "simulator steps per agent step (unset: the task's)"}
     )
+    noise_level: Literal["episode", "frame"] = field(
+        default="episode",
+        metadata={
+            "help": "episode: one noise level t per episode, fresh source noise per frame (the "
+            "authors' draw); frame: t drawn per frame from the frame's seed"
+        },
+    )
+    noise_range: tuple[int, int] | None = field(
+        default=None,
+        metadata={"help": "noise-level range LOW HIGH of t (unset: the task's, [400, 500))"},
+    )
     max_steps: int | None = field(
         default=None,
         metadata={"help": "cut episodes after this many agent steps (unset: the task's length)"},
@@ -193,6 +204,10 @@ class ActorConfig:
         window, stride = self.video_windowing()
         if self.video and stride > window:
             raise ValueError(f"video_stride ({stride}) must be at most video_window ({window})")
+        if self.noise_level not in ("episode", "frame"):
+            raise ValueError(f"noise_level must be 'episode' or 'frame', got {self.noise_level!r}")
+        if self.noise_range is not None and not 0 <= self.noise_range[0] < self.noise_range[1]:
+            raise ValueError(f"noise_range must satisfy 0 <= LOW < HIGH, got {self.noise_range}")
         if self.camera_list == ():
             raise ValueError(f"cameras must name at least one camera, got {self.cameras!r}")
 

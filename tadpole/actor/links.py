@@ -63,6 +63,11 @@ def reward_seed(seed: int, actor_id: str, episode: int, step: int, view: int) ->
     return _hash_seed("reward", seed, actor_id, episode, step, view, bits=63)
 
 
+def timestep_seed(seed: int, actor_id: str, episode: int) -> int:
+    """The seed of an episode's noise level t: every frame of the episode is scored at one t."""
+    return _hash_seed("timestep", seed, actor_id, episode, bits=63)
+
+
 def video_seed(seed: int, actor_id: str, episode: int) -> int:
     """The seed of an episode's Video-TADPoLe session (every window's noise level and noise)."""
     return _hash_seed("video", seed, actor_id, episode, bits=63)
@@ -237,27 +242,44 @@ class RewardScorer:
         return self._retrier.failures
 
     def submit(
-        self, frames: np.ndarray, prompt: str, seeds: Sequence[int], stop: threading.Event
+        self,
+        frames: np.ndarray,
+        prompt: str,
+        seeds: Sequence[int],
+        stop: threading.Event,
+        **options: Any,
     ) -> Future[np.ndarray]:
         """Scores (N, H, W, 3) frames in the background: a future of (N,) float32 rewards.
 
-        A failed request is retried with the same seeds until it succeeds or `stop` is set.
+        A failed request is retried with the same seeds (and `options`, the `FrameScorer`'s:
+        noise_range, timestep_seeds, ...) until it succeeds or `stop` is set.
         """
-        return self._pool.submit(self._score, frames, prompt, [int(s) for s in seeds], stop)
+        seed_list = [int(s) for s in seeds]
+        return self._pool.submit(self._score, frames, prompt, seed_list, stop, options)
 
     def score(
-        self, frames: np.ndarray, prompt: str, seeds: Sequence[int], stop: threading.Event
+        self,
+        frames: np.ndarray,
+        prompt: str,
+        seeds: Sequence[int],
+        stop: threading.Event,
+        **options: Any,
     ) -> np.ndarray:
         """`submit` and wait: (N,) float32 rewards."""
-        return wait_future(self.submit(frames, prompt, seeds, stop), stop)
+        return wait_future(self.submit(frames, prompt, seeds, stop, **options), stop)
 
     def _score(
-        self, frames: np.ndarray, prompt: str, seeds: list[int], stop: threading.Event
+        self,
+        frames: np.ndarray,
+        prompt: str,
+        seeds: list[int],
+        stop: threading.Event,
+        options: dict[str, Any],
     ) -> np.ndarray:
         """One Score request, retried; checks that the answer fits the request."""
 
         def attempt() -> np.ndarray:
-            result = self._scorer.score(frames, prompt, seeds)
+            result = self._scorer.score(frames, prompt, seeds, **options)
             rewards = np.asarray(result.rewards, dtype=np.float32)
             if rewards.shape != (len(frames),) or [int(s) for s in result.seeds] != seeds:
                 raise ActorError(

@@ -58,6 +58,7 @@ from tadpole.actor.links import (
     reward_client,
     reward_seed,
     say,
+    timestep_seed,
     video_seed,
     wait_future,
 )
@@ -78,6 +79,7 @@ __all__ = [
     "read_episodes",
     "reward_seed",
     "run",
+    "timestep_seed",
     "video_seed",
 ]
 
@@ -138,6 +140,7 @@ class Actor:
                         cameras=config.camera_list,
                         action_repeat=config.action_repeat,
                         render_quality=config.render_quality,
+                        noise_range=config.noise_range,
                     )
                 )
         except Exception:
@@ -379,7 +382,14 @@ class Actor:
                     for i in active
                     for v in range(self.views)
                 ]
-                scored = scorer.submit(batch, self.prompt, seeds, stop)
+                options: dict[str, Any] = {"noise_range": self.envs[0].noise_range}
+                if self.config.noise_level == "episode":  # one t per episode (the authors')
+                    options["timestep_seeds"] = [
+                        timestep_seed(self.config.seed, self.config.actor_id, traces[i].episode)
+                        for i in active
+                        for _ in range(self.views)
+                    ]
+                scored = scorer.submit(batch, self.prompt, seeds, stop, **options)
             if pending is not None:  # the previous step was scored while these envs stepped
                 self._settle(pending, traces, stop)
             pending = _Step(active, out, infos, scored)
