@@ -602,6 +602,12 @@ def test_video_episodes_arrive_once_with_the_offline_clip_rewards(video_reward, 
     assert run.join() == 0
     assert_exactly_once(learner.episodes, 4, cfg)
     assert run.actor.stats.video_replays == 0
+    ep = learner.episodes[(cfg.actor_id, 0)]
+    assert {k: ep.extra[k] for k in ("video_window", "video_stride", "video_reset_frame")} == {
+        "video_window": 4.0,
+        "video_stride": 2.0,
+        "video_reset_frame": 1.0,
+    }
     assert_video_rewards_are_offline_clips(
         list(learner.episodes.values()), cfg, f"127.0.0.1:{video_reward.port}"
     )

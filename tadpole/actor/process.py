@@ -463,8 +463,21 @@ class Actor:
             extra={
                 "random_steps": float(trace.random_steps),
                 "weights_version": float(trace.weights_version),
+                **self._video_extra(trace),
             },
         )
+
+    def _video_extra(self, trace: _Trace) -> dict[str, float]:
+        """--video: the windows the rewards came from (n, stride, o_0 first or not) and how
+        many times the episode was replayed to a new session."""
+        if trace.video is None:
+            return {}
+        return {
+            "video_window": float(self.video_window),
+            "video_stride": float(self.video_stride),
+            "video_reset_frame": float(trace.video.offset),
+            "video_replays": float(trace.video.replays),
+        }
 
     def _finish_round(
         self,
