@@ -48,6 +48,10 @@ def _serve(args: argparse.Namespace) -> int:
     try:
         if config.token is not None:
             validate_token(config.token)
+        if "diffusion" in (config.scorer, config.video_scorer):  # before the port is bound
+            from tadpole.server.models import check_device_dtype
+
+            check_device_dtype(config.device, config.dtype)
         server = RewardServer(config, metrics=metrics)
     except ValueError as e:
         print(f"tadpole serve: {e}", file=sys.stderr)
@@ -105,7 +109,7 @@ def _serve(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        core = server.wait_ready()
+        core = _wait_loaded(server, config)
     except Exception as e:
         if http is not None:
             http.stop()
@@ -115,11 +119,18 @@ def _serve(args: argparse.Namespace) -> int:
             return 2
         print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    info = core.scorer.info
+    infos = [core.scorer.info]  # every loaded model: image, then video
+    if server.video_core is not None:
+        infos.append(server.video_core.scorer.info)
+    for info in infos:
+        model = "" if info.model == info.kind else f" {info.model}"
+        print(
+            f"tadpole serve: SERVING {info.kind} scorer{model} on {info.device} "
+            f"({info.dtype}, {info.resolution}px, {info.prediction_type})",
+            flush=True,
+        )
     print(
-        f"tadpole serve: SERVING {info.kind} scorer on {info.device} ({info.dtype}, "
-        f"{info.resolution}px, {info.prediction_type}); max batch {config.max_batch}, "
-        f"max delay {config.max_delay_ms} ms",
+        f"tadpole serve: max batch {config.max_batch}, max delay {config.max_delay_ms} ms",
         flush=True,
     )
     stop.wait()
@@ -160,6 +171,32 @@ def is_loopback(host: str) -> bool:
 
 class _BadImage(ValueError):
     """An image file that is missing or not an image (one line, no traceback)."""
+
+
+LOAD_PROGRESS_S = 15.0
+"""Seconds between "still loading" lines while the scorers load (real models: minutes)."""
+
+
+def _wait_loaded(server, config):
+    """server.wait_ready(), saying every LOAD_PROGRESS_S which scorer is still loading."""
+    import time
+
+    started = time.monotonic()
+    while True:
+        try:
+            return server.wait_ready(LOAD_PROGRESS_S)
+        except TimeoutError as e:
+            if e is server.load_error:
+                raise
+        if server.core is None:
+            what = f"image scorer ({config.model if config.scorer == 'diffusion' else 'mock'})"
+        else:
+            video = config.video_model if config.video_scorer == "diffusion" else "mock"
+            what = f"video scorer ({video})"
+        print(
+            f"tadpole serve: still loading the {what}: {time.monotonic() - started:.0f} s",
+            flush=True,
+        )
 
 
 def _load_image(path: str):
@@ -249,7 +286,11 @@ def _score(args: argparse.Namespace) -> int:
         offline()
         try:
             scorer = _local_scorer(args)
-        except ModelNotFoundError as e:
+            check_prompt = getattr(scorer, "check_prompt", None)  # refused, never cut
+            for prompt in (args.prompt, args.negative_prompt):
+                if check_prompt is not None and prompt:
+                    check_prompt(prompt)
+        except (ModelNotFoundError, ValueError) as e:  # also a bad --dtype/--device
             print(f"tadpole score: {e}", file=sys.stderr)
             return 2
         try:
@@ -280,8 +321,12 @@ def _local_scorer(args: argparse.Namespace):
 
         return MockScorer()
     from tadpole.server.diffusion import DiffusionScorer
+    from tadpole.server.models import check_device_dtype
 
-    return DiffusionScorer(args.model, device=args.device)
+    check_device_dtype(args.device, args.dtype)  # one clear line before any weights load
+    return DiffusionScorer(
+        args.model, device=args.device, dtype=args.dtype, weights_variant=args.weights_variant
+    )
 
 
 def _make_tiny_model(args: argparse.Namespace) -> int:
@@ -398,6 +443,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="score in this process with a diffusers folder or Hub id")
     p.add_argument("--scorer", choices=["mock"], help="score in-process with the mock scorer")
     p.add_argument("--device", default="auto", help="device for --model (default: auto)")
+    p.add_argument(
+        "--dtype",
+        default="auto",
+        choices=["auto", "float32", "bfloat16", "float16"],
+        help="dtype for --model, as `tadpole serve --dtype` (auto: float16 on GPU, float32 "
+        "on CPU; bfloat16 is 2-5x faster on a CPU)",
+    )
+    p.add_argument(
+        "--weights-variant",
+        default="auto",
+        choices=["auto", "default", "fp16"],
+        help="weight files of --model: auto (plain, else an fp16-only snapshot, upcast to "
+        "--dtype), default or fp16",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the first image; +1 per image")
     p.add_argument(
         "--noise-samples",
@@ -445,7 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
     p.add_argument(
         "name",
-        help="batching | overhead | noise-samples | actor | learner | video | gpu-unet | all",
+        help="batching | overhead | noise-samples | actor | learner | video | gpu-unet | "
+        "real-arch | all",
     )
     p.add_argument("rest", nargs=argparse.REMAINDER, help="benchmark options (see --help)")
     p.set_defaults(fn=_bench)

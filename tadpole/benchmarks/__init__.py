@@ -20,12 +20,14 @@ BENCHMARKS = {
     "ray": "tadpole.benchmarks.ray_overhead",
     "hostile": "tadpole.benchmarks.hostile",
     "soak": "tadpole.benchmarks.soak",
+    "real-arch": "tadpole.benchmarks.real_arch",
 }
 
 
 def run(name: str, argv: list[str]) -> int:
     """Run one benchmark (or `all` of the CPU ones) with its own argv."""
-    heavy = ("gpu-unet", "job", "ray", "hostile", "soak")  # a GPU; whole runs; minutes of load
+    # a GPU; whole runs; minutes of load; real-size models
+    heavy = ("gpu-unet", "job", "ray", "hostile", "soak", "real-arch")
     names = [n for n in BENCHMARKS if n not in heavy] if name == "all" else [name]
     for n in names:
         if n not in BENCHMARKS:

@@ -122,6 +122,13 @@ class ServeConfig(VideoServeConfig):
     dtype: Literal["auto", "float32", "float16", "bfloat16"] = field(
         default="auto", metadata={"help": "auto: float16 on GPU, float32 on CPU"}
     )
+    weights_variant: Literal["auto", "default", "fp16"] = field(
+        default="auto",
+        metadata={
+            "help": "model weight files: auto (plain, else an fp16-only snapshot's "
+            "*.fp16.safetensors, upcast to --dtype), default or fp16"
+        },
+    )
     noise_range: tuple[int, int] = field(
         default=NOISE_RANGE_IMAGE, metadata={"help": "default noise-level range [low, high)"}
     )

@@ -63,7 +63,12 @@ def build_scorer(config: ServeConfig) -> Scorer:
         return MockScorer(latency_s=config.mock_latency_ms / 1000.0)
     from tadpole.server.diffusion import DiffusionScorer
 
-    return DiffusionScorer(config.model, device=config.device, dtype=config.dtype)
+    return DiffusionScorer(
+        config.model,
+        device=config.device,
+        dtype=config.dtype,
+        weights_variant=config.weights_variant,
+    )
 
 
 def public_model_id(model: str) -> str:
@@ -140,6 +145,14 @@ class ScoringCore:
                 f"noise_samples {job.noise_samples} is more than this server's max_batch of "
                 f"{self.config.max_batch} draws per model call"
             )
+        check_prompt = getattr(self.scorer, "check_prompt", None)  # text-encoder scorers
+        if check_prompt is not None:
+            for prompt in (job.prompt, job.negative_prompt):
+                try:
+                    if prompt:
+                        check_prompt(prompt)
+                except ValueError as e:  # too many tokens: refused, never cut
+                    raise InvalidRequest(str(e)) from None
         return job
 
     def submit(self, job: ScoreJob, deadline: float | None) -> futures.Future[FrameTerms]:
