@@ -1001,16 +1001,21 @@ class HttpServer:
         except SystemExit:  # uvicorn exits when it cannot bind; start() reports it
             pass
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """Stop accepting, let in-flight requests finish (grace_s), then stop the thread."""
+    def stop(self, timeout: float = 5.0) -> bool:
+        """Stop accepting, let in-flight requests finish (grace_s), then stop the thread.
+
+        Waits `timeout` for that, then forces the connections closed and waits one second
+        more; returns whether the server thread ended."""
         if self._thread is None:
-            return
+            return True
         self.server.should_exit = True
         self._thread.join(timeout)
         if self._thread.is_alive():
             self.server.force_exit = True
-            self._thread.join(timeout)
+            self._thread.join(1.0)
+        ended = not self._thread.is_alive()
         self._thread = None
+        return ended
 
     def __enter__(self) -> HttpServer:
         self.start()

@@ -286,6 +286,24 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
         return self._core(context).info()
 
 
+def _can_bind(host: str, port: int) -> bool:
+    """Whether (host, port) can be bound now, as gRPC binds it (SO_REUSEADDR, TCP)."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host.strip("[]") or None, port, type=socket.SOCK_STREAM)
+    except OSError:
+        return False
+    for family, kind, proto, _, sockaddr in infos:
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                probe.bind(sockaddr)
+            except OSError:
+                return False
+    return True
+
+
 class RewardServer:
     """A gRPC server that listens at once and loads its scorer in the background.
 
@@ -371,6 +389,12 @@ class RewardServer:
     def start(self) -> int:
         """Listen, then load the scorer in the background. Returns the bound port."""
         address = f"{self.config.host}:{self.config.port}"
+        in_use = OSError(
+            f"cannot listen on {address}: port {self.config.port} is in use or the "
+            "address is not this machine's"
+        )
+        if self.config.port and not _can_bind(self.config.host, self.config.port):
+            raise in_use  # checked here first, so grpc's core logs no error lines of its own
         try:
             if self._credentials is None:
                 self.port = self.grpc.add_insecure_port(address)
@@ -379,10 +403,7 @@ class RewardServer:
         except RuntimeError:  # grpcio: "Failed to bind to address ..."
             self.port = 0
         if self.port == 0:
-            raise OSError(
-                f"cannot listen on {address}: port {self.config.port} is in use or the "
-                "address is not this machine's"
-            )
+            raise in_use
         self.grpc.start()
         threading.Thread(target=self._load, name="tadpole-load", daemon=True).start()
         return self.port
