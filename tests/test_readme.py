@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -98,10 +99,18 @@ def server(tmp_path_factory):
     proc.wait(30)
 
 
-def run_example(code: str, lang: str, cwd: Path, swap: dict[str, str]) -> str:
+def run_example(
+    code: str, lang: str, cwd: Path, swap: dict[str, str], token: str | None = TOKEN
+) -> str:
+    """Run an example as written (ports swapped); `token`: the TADPOLE_TOKEN it runs with."""
     for old, new in swap.items():
         code = code.replace(old, new)
-    env = {**os.environ, "TADPOLE_TOKEN": TOKEN, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    if lang == "bash":  # the harness, not the example: no background job outlives it
+        code = "trap 'kill $(jobs -p) 2>/dev/null || true' EXIT\n" + code
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env.pop("TADPOLE_TOKEN", None)
+    if token is not None:
+        env["TADPOLE_TOKEN"] = token
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env['PATH']}"  # python, tadpole
     cmd = (
         [sys.executable, "-c", code]
@@ -121,11 +130,31 @@ def test_an_example_prints_what_the_readme_shows(name, server, tmp_path):
     assert got.strip() == expected.strip()
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 @pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_the_parts_run_alone(tmp_path):
+    lang, code, expected = _find("parts")
+    assert expected is not None
+    swap = {"50051": str(_free_port()), "50061": str(_free_port())}
+    lines = run_example(code, lang, tmp_path, swap, token=None).splitlines()
+    for line in expected.splitlines():
+        assert line in lines, f"{line!r} not in:\n{lines}"
+    assert (tmp_path / "eps.msgpack").exists()
+    assert (tmp_path / "runs" / "by-hand" / "episodes.log").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_the_run_example_says_it_ends_within_seeding(tmp_path):
     lang, code, expected = _find("run-humanoid")
     assert expected is not None
-    got = run_example(code, lang, tmp_path, {})
+    got = run_example(code, lang, tmp_path, {}, token=None)
     lines = got.splitlines()
     for line in expected.splitlines():
         assert line in lines, f"{line!r} not in:\n{got}"
