@@ -177,7 +177,8 @@ def idle_streams(server: ServerProcess, n: int, calls: int = 5) -> None:
         request_serializer=reward_pb2.ScoreRequest.SerializeToString,
         response_deserializer=reward_pb2.ScoreResponse.FromString,
     )
-    latencies, codes = [], Counter()
+    latencies: list[float] = []
+    codes: Counter[str] = Counter()
     for _ in range(calls):
         started = time.monotonic()
         try:
@@ -260,8 +261,7 @@ def http_overload(port: int, n: int, deadline_s: float) -> None:
     until = time.monotonic() + 4 * deadline_s + 30
     while pending and time.monotonic() < until:
         for key, _ in selector.select(timeout=1.0):
-            c = key.fileobj
-            assert isinstance(c, socket.socket)
+            c = next(conn for conn in pending if conn is key.fileobj)
             data = c.recv(65536)
             status = data.split(b" ", 2)[1].decode() if data.startswith(b"HTTP/") else "closed"
             statuses[status] += 1
