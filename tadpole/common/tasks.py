@@ -7,9 +7,10 @@ names n = 4 for Dog and does not name Humanoid's, so 4 is used there too (its te
 programming over all windows); the noise level is U(500, 600), the server's video default.
 
 `TASK_SIZES`: (obs_dim, action_dim, episode agent steps at the task's own action repeat) of the
-paper's tasks and the CPU demo task, so the learner sizes its networks and replay without
-building an env. `tests/test_actor.py` checks every row against the real env. Any other task
-takes its sizes from the actors' hello (`tadpole.actor` checks them against LearnerInfo).
+paper's tasks and the dm_control suite tasks, so the learner sizes its networks and replay
+without building an env (no MuJoCo in the learner). `tests/test_layout.py` checks every row
+against the real env. A task outside the table (none today that builds) makes the learner
+build the env once for its sizes.
 """
 
 from __future__ import annotations
@@ -54,6 +55,43 @@ TASK_SIZES: dict[str, TaskSizes] = {
     **{f"mw-{t}": _METAWORLD for t in _METAWORLD_TASKS},
     "cartpole-swingup": TaskSizes(5, 1, 500),
     "cartpole-balance": TaskSizes(5, 1, 500),
+    # The plain dm_control suite tasks `tadpole.actor.envs.list_tasks` offers (measured).
+    "acrobot-swingup": TaskSizes(6, 1, 500),
+    "acrobot-swingup_sparse": TaskSizes(6, 1, 500),
+    "ball_in_cup-catch": TaskSizes(8, 2, 500),
+    "cartpole-balance_sparse": TaskSizes(5, 1, 500),
+    "cartpole-swingup_sparse": TaskSizes(5, 1, 500),
+    "cartpole-three_poles": TaskSizes(11, 1, 500),
+    "cartpole-two_poles": TaskSizes(8, 1, 500),
+    "cheetah-run": TaskSizes(17, 6, 500),
+    "dog-fetch": TaskSizes(232, 38, 500),
+    "finger-spin": TaskSizes(9, 2, 500),
+    "finger-turn_easy": TaskSizes(12, 2, 500),
+    "finger-turn_hard": TaskSizes(12, 2, 500),
+    "fish-swim": TaskSizes(24, 5, 500),
+    "fish-upright": TaskSizes(21, 5, 500),
+    "hopper-hop": TaskSizes(15, 4, 500),
+    "hopper-stand": TaskSizes(15, 4, 500),
+    "humanoid-run_pure_state": TaskSizes(55, 21, 500),
+    "humanoid_CMU-run": TaskSizes(137, 56, 500),
+    "humanoid_CMU-stand": TaskSizes(137, 56, 500),
+    "humanoid_CMU-walk": TaskSizes(137, 56, 500),
+    "manipulator-bring_ball": TaskSizes(44, 5, 500),
+    "manipulator-bring_peg": TaskSizes(44, 5, 500),
+    "manipulator-insert_ball": TaskSizes(44, 5, 500),
+    "manipulator-insert_peg": TaskSizes(44, 5, 500),
+    "pendulum-swingup": TaskSizes(3, 1, 500),
+    "point_mass-easy": TaskSizes(4, 2, 500),
+    "point_mass-hard": TaskSizes(4, 2, 500),
+    "reacher-easy": TaskSizes(6, 2, 500),
+    "reacher-hard": TaskSizes(6, 2, 500),
+    "stacker-stack_2": TaskSizes(49, 5, 500),
+    "stacker-stack_4": TaskSizes(63, 5, 500),
+    "swimmer-swimmer15": TaskSizes(61, 14, 500),
+    "swimmer-swimmer6": TaskSizes(25, 5, 500),
+    "walker-run": TaskSizes(24, 6, 500),
+    "walker-stand": TaskSizes(24, 6, 500),
+    "walker-walk": TaskSizes(24, 6, 500),
 }
 
 
