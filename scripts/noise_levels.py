@@ -52,8 +52,8 @@ def score(scorer: InProcessScorer, frames: np.ndarray, per_episode: bool) -> np.
     rewards = np.zeros((e_count, steps))
     for e in range(e_count):
         seeds = [1_000_003 * e + t for t in range(steps)]
-        options = {"timestep_seeds": [77_777 + e] * steps} if per_episode else {}
-        rewards[e] = scorer.score(frames[e], PROMPT, seeds, **options).rewards
+        timestep_seeds = [77_777 + e] * steps if per_episode else None  # None: t per frame
+        rewards[e] = scorer.score(frames[e], PROMPT, seeds, timestep_seeds=timestep_seeds).rewards
     return rewards
 
 
@@ -77,7 +77,7 @@ def main() -> None:
 
     torch.set_num_threads(1)  # the fastest on a small shared CPU (no oversubscription)
     start = time.perf_counter()
-    scorer = InProcessScorer(DiffusionScorer(TOY_MODEL, device="cpu"))
+    scorer = InProcessScorer(DiffusionScorer(str(TOY_MODEL), device="cpu"))
     frames = rollouts(args.episodes, args.steps, args.seed)
     # One fixed frame (the first frame of episode 0) repeated as every step of every episode.
     still = np.broadcast_to(frames[0, :1], frames.shape)

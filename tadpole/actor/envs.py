@@ -35,6 +35,10 @@ RenderQuality = Literal["paper", "fast"]
 CameraRef = int | str
 Family = Literal["tadpole", "suite", "metaworld"]
 
+# Noise levels: the paper's image goal-task range, which it reuses for Meta-World (the authors'
+# example commands pass 500 instead).
+_IMAGE_NOISE_RANGE = (400, 500)
+
 
 @dataclass(frozen=True)
 class TaskSpec:
@@ -54,7 +58,7 @@ class TaskSpec:
     # Cameras moved to a new position (orientation kept) before rendering, by name.
     moved_cameras: tuple[tuple[str, tuple[float, float, float]], ...] = ()
     # Noise-level range [low, high) of the diffusion timestep t the task's frames are scored at.
-    noise_range: tuple[int, int] = (400, 500)
+    noise_range: tuple[int, int] = _IMAGE_NOISE_RANGE
 
 
 # --- task registry --------------------------------------------------------------------------
@@ -76,9 +80,7 @@ _METAWORLD_FLIPPED = ("corner", "corner2", "corner3", "corner4")
 # Meta-World v3 that is exactly corner4's pose. The default pose's view is much wider.
 _METAWORLD_MOVED = (("corner2", (0.75, 0.075, 0.7)),)
 
-# Noise levels: the paper's image goal-task range, which it reuses for Meta-World (the authors'
-# example commands pass 500 instead). A Meta-World task's range can be set on its own below.
-_IMAGE_NOISE_RANGE = (400, 500)
+# A Meta-World task's noise-level range can be set on its own here (default: the paper's).
 _METAWORLD_NOISE_RANGES: Mapping[str, tuple[int, int]] = {}  # task -> range; default: the paper
 
 _TADPOLE_PROMPTS = {
