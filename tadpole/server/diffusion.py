@@ -351,6 +351,16 @@ class FrozenDiffusion:
         if check is not None:
             check(prompt)
 
+    def _place(self, device: str, dtype: DType) -> None:
+        """Quiet the Hugging Face loaders' progress bars and choose the device and dtype."""
+        import diffusers
+        import transformers
+
+        diffusers.utils.logging.disable_progress_bar()
+        transformers.utils.logging.disable_progress_bar()
+        self.device = resolve_device(device)
+        self.dtype = resolve_dtype(dtype, self.device)
+
     def _make_batch_invariant(self) -> None:
         """Switch the modules to batch-invariant CPU execution (`tadpole.server.invariant`)."""
         make_batch_invariant(self.unet)
@@ -549,15 +559,9 @@ class DiffusionScorer(FrozenDiffusion):
         batch_invariant: bool | None = None,
         weights_variant: WeightsVariant = "auto",
     ):
-        import diffusers
-        import transformers
         from diffusers import UNet2DConditionModel
 
-        diffusers.utils.logging.disable_progress_bar()
-        transformers.utils.logging.disable_progress_bar()
-
-        self.device = resolve_device(device)
-        self.dtype = resolve_dtype(dtype, self.device)
+        self._place(device, dtype)
         folder = resolve_model_dir(model, required=())
         self.spec = ModelSpec.read(folder)
         path = resolve_model_dir(str(folder), required=self.spec.required)

@@ -42,8 +42,9 @@ class Limits:
 
 
 @dataclass(frozen=True)
-class Defaults:
-    """What a request gets for the parameters it leaves unset."""
+class RewardParams:
+    """The reward parameters (ScoreJob's): validated ones, or a server's defaults for those a
+    request leaves unset (`Defaults`)."""
 
     noise_range: tuple[int, int] = NOISE_RANGE_IMAGE
     w_align: float = W_ALIGN
@@ -51,7 +52,11 @@ class Defaults:
     noise_samples: int = 1
     variant: RewardVariant = DEFAULT_VARIANT
     negative_prompt: str | None = None
-    """For contrastive requests that send none."""
+    """As a default: for contrastive requests that send none."""
+
+
+Defaults = RewardParams
+"""What a request gets for the parameters it leaves unset."""
 
 
 def _check_weight(name: str, value: float | None, default: float) -> float:
@@ -90,18 +95,6 @@ def _check_variant(
             f"negative_prompt is only used by the contrastive variant, not {chosen!r}"
         )
     return chosen, None
-
-
-@dataclass(frozen=True)
-class RewardParams:
-    """Validated reward parameters, the server's defaults filled in (ScoreJob's fields)."""
-
-    noise_range: tuple[int, int]
-    w_align: float
-    w_rec: float
-    noise_samples: int
-    variant: RewardVariant
-    negative_prompt: str | None
 
 
 def parse_reward_params(

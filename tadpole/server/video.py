@@ -39,8 +39,6 @@ from tadpole.server.mock import MockVideoScorer as MockVideoScorer
 from tadpole.server.models import (
     DType,
     load_part,
-    resolve_device,
-    resolve_dtype,
     resolve_model_dir,
 )
 from tadpole.server.reward import DEFAULT_VARIANT, W_ALIGN, W_REC, RewardVariant
@@ -115,14 +113,9 @@ class VideoDiffusionScorer(FrozenDiffusion):
         prompt_cache: int = 256,
         batch_invariant: bool | None = None,
     ):
-        import diffusers
-        import transformers
         from diffusers import AutoencoderKL
 
-        diffusers.utils.logging.disable_progress_bar()
-        transformers.utils.logging.disable_progress_bar()
-        self.device = resolve_device(device)
-        self.dtype = resolve_dtype(dtype, self.device)
+        self._place(device, dtype)
         path = resolve_model_dir(
             model, required=("unet", "vae", "text_encoder", "tokenizer", "scheduler")
         )

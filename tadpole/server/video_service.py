@@ -301,30 +301,19 @@ class VideoCore:
         stride: int,
         seed: int | None,
         episode_length: int,
-        noise_range: tuple[int, int] | None,
-        w_align: float | None,
-        w_rec: float | None,
-        noise_samples: int = 0,
-        variant: str | None = None,
-        negative_prompt: str | None = None,
         alignment: str | None = None,
+        **values: Any,
     ) -> SessionParams:
         """Plain start values -> SessionParams, or InvalidRequest saying why not.
 
-        The reward parameters are validated as for images (`parse_reward_params`), against
-        the video defaults; `alignment` None or "" is "step" (what older clients send).
+        `values` are the reward parameters (`reward_values` of the message), validated as for
+        images by `parse_reward_params`, against the video defaults; `alignment` None or ""
+        is "step" (what older clients send).
         """
         check_prompt("prompt", prompt, self.limits)
+        limits, defaults, steps = self.limits, self.defaults, self.scorer.info.num_train_timesteps
         reward = parse_reward_params(
-            noise_range=noise_range,
-            w_align=w_align,
-            w_rec=w_rec,
-            noise_samples=noise_samples,
-            variant=variant,
-            negative_prompt=negative_prompt,
-            limits=self.limits,
-            defaults=self.defaults,
-            num_train_timesteps=self.scorer.info.num_train_timesteps,
+            **values, limits=limits, defaults=defaults, num_train_timesteps=steps
         )
         aligned = alignment or "step"
         if aligned not in ALIGNMENTS:
