@@ -550,8 +550,8 @@ def main(argv: list[str] | None = None) -> int:
         rest = argv[at + 1 :]
         parser_module, _, parser_fn = parser_at.partition(":")
         # --help and bad flags are answered here, before the heavy module is imported
-        parsed = getattr(importlib.import_module(parser_module), parser_fn)().parse_args(rest)
-        rest = _env_token(argv[at], parsed, rest)
+        # (each module reads its own environment, e.g. $TADPOLE_TOKEN, at its entry point)
+        getattr(importlib.import_module(parser_module), parser_fn)().parse_args(rest)
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as e:
@@ -563,18 +563,6 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.fn(args) or 0)
     except ModuleNotFoundError as e:
         return _missing_extra(args.command, e)
-
-
-def _env_token(command: str, parsed: argparse.Namespace, rest: list[str]) -> list[str]:
-    """`tadpole actor`: $TADPOLE_TOKEN, read once here, is its reward token unless a flag is."""
-    import os
-
-    from tadpole.common.auth import TOKEN_ENV
-
-    token = os.environ.get(TOKEN_ENV)
-    if command == "actor" and token and getattr(parsed, "reward_token", None) is None:
-        return [*rest, "--reward-token", token]
-    return rest
 
 
 def _logging(level: str) -> None:

@@ -133,7 +133,11 @@ class ActorConfig:
     )
     reward_token: str | None = field(
         default=None,
-        metadata={"help": "bearer token for the reward server (needs a client with auth)"},
+        metadata={"help": "bearer token for the reward server (unset: $TADPOLE_TOKEN)"},
+    )
+    learner_token: str | None = field(
+        default=None,
+        metadata={"help": "bearer token for the learner (unset: $TADPOLE_TOKEN)"},
     )
     video: bool = field(
         default=False,

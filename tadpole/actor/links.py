@@ -25,7 +25,7 @@ import grpc
 import numpy as np
 
 from tadpole.actor.config import ActorConfig
-from tadpole.common.channels import RETRYABLE, describe
+from tadpole.common.channels import RETRYABLE, auth_metadata, describe
 from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
 from tadpole.protos import learner_pb2, learner_pb2_grpc
@@ -544,12 +544,15 @@ class LearnerLink:
             ],
         )
         self._stub = learner_pb2_grpc.LearnerServiceStub(self._channel)
+        self._metadata = auth_metadata(config.learner_token)
         self.act_retries = Retrier(f"learner {config.learner}", config, rng)
         self.put_retries = Retrier(f"learner {config.learner}", config, rng)
 
     def _unary(self, method: Any, request: Any, stop: threading.Event) -> Any:
         """One call with the learner deadline that gives up when `stop` is set."""
-        future = method.future(request, timeout=self._config.learner_timeout_s)
+        future = method.future(
+            request, timeout=self._config.learner_timeout_s, metadata=self._metadata
+        )
         return wait_future(future, stop)
 
     def info(self, stop: threading.Event) -> learner_pb2.LearnerInfo:

@@ -26,8 +26,10 @@ appended to `--output` (a msgpack file, `read_episodes` reads it back).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
+import os
 import random
 import signal
 import subprocess
@@ -63,6 +65,7 @@ from tadpole.actor.links import (
     wait_future,
 )
 from tadpole.actor.sinks import ActorStats, EpisodeFile, Outbox, read_episodes
+from tadpole.common.auth import TOKEN_ENV
 from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
 from tadpole.config import add_arguments, from_args
@@ -611,6 +614,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     except ValueError as e:
         say(str(e), err=True)
         return 2
+    token = os.environ.get(TOKEN_ENV) or None  # read once, here at the entry point
+    config = dataclasses.replace(
+        config,
+        reward_token=config.reward_token if config.reward_token is not None else token,
+        learner_token=config.learner_token if config.learner_token is not None else token,
+    )
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
