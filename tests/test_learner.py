@@ -393,7 +393,7 @@ def test_evaluation_rounds_every_eval_freq_steps_give_a_success_rate_with_its_co
         ("schedule", "3", "2", "0.6667"),
         ("final", "1", "0", "0.0000"),  # written at shutdown with its real count
     ]
-    assert rows[0]["env_steps"] == "40"
+    assert rows[0]["env_steps"] == "40" and [r["round"] for r in rows] == ["1", "2"]
 
 
 def test_the_learner_needs_its_token_when_it_has_one_and_health_stays_open(learner):

@@ -558,8 +558,7 @@ class Evaluations:
             return sum(1 for _ in csv.DictReader(f))
 
     def _open(self, source: str, env_steps: int, updates: int) -> _Round:
-        self._number += 1
-        return _Round(self._number, env_steps, updates, source)
+        return _Round(0, env_steps, updates, source)  # numbered when written
 
     def after_train_episode(self, actor_id: str, env_steps: int, updates: int) -> bool:
         """Note a training episode's steps; True when its actor should run an evaluation."""
@@ -599,6 +598,8 @@ class Evaluations:
                     del self._unasked[ep.actor_id]
 
     def _write(self, r: _Round) -> None:
+        self._number += 1
+        r.number = self._number
         new = not self.path.exists()
         with open(self.path, "a", newline="") as f:
             out = csv.DictWriter(f, self.FIELDS)
