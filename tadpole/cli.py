@@ -341,11 +341,16 @@ def _make_tiny_model(args: argparse.Namespace) -> int:
         print(f"wrote a tiny random-weight AnimateDiff pipeline ({args.resolution}px) to {out}")
         return 0
     out = make_tiny_model(
-        args.dir, resolution=args.resolution, prediction_type=args.prediction_type, seed=args.seed
+        args.dir,
+        resolution=args.resolution,
+        prediction_type=args.prediction_type,
+        seed=args.seed,
+        size=args.size,
+        variant="fp16" if args.fp16 else None,
     )
     print(
-        f"wrote a tiny random-weight SD pipeline ({args.resolution}px, "
-        f"{args.prediction_type}) to {out}"
+        f"wrote a {args.size} random-weight SD pipeline ({args.resolution}px, "
+        f"{args.prediction_type}{', fp16-variant files only' if args.fp16 else ''}) to {out}"
     )
     return 0
 
@@ -496,6 +501,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.add_argument("--video", action="store_true", help="write a tiny AnimateDiff pipeline instead")
+    p.add_argument(
+        "--size",
+        default="tiny",
+        choices=["tiny", "real-width"],
+        help="tiny (narrow, fast) or real-width (SD 2.1's layer widths, one layer per block: "
+        "shows what only real sizes show, e.g. batch invariance)",
+    )
+    p.add_argument(
+        "--fp16", action="store_true", help="save only *.fp16.safetensors, as SD downloads do"
+    )
     p.set_defaults(fn=_make_tiny_model)
 
     for name, (_, _, summary) in DELEGATED.items():

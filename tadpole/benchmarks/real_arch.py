@@ -28,7 +28,7 @@ from pathlib import Path
 MODELS = ("real-width", "sd21-unet")
 
 
-def _random_sd21(dtype_name: str, batch_invariant: bool):
+def _random_sd21(dtype_name: str, batch_invariant: bool, device: str = "cpu"):
     """SD 2.1-base's UNet and VAE with random weights, built in `dtype` with no fp32 copy."""
     import torch
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
@@ -80,9 +80,9 @@ def _random_sd21(dtype_name: str, batch_invariant: bool):
         )
     ).to(dtype)
     encoder = ClipTextEncoder.__new__(ClipTextEncoder)
-    encoder.model = text.eval().requires_grad_(False)
+    encoder.model = text.eval().requires_grad_(False).to(device)
     encoder.tokenizer = CLIPTokenizer(vocab=vocab, merges=[], model_max_length=77)
-    encoder.device = torch.device("cpu")
+    encoder.device = torch.device(device)
     scheduler = DDPMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012)
     return DiffusionScorer.from_modules(
         unet,
@@ -90,6 +90,7 @@ def _random_sd21(dtype_name: str, batch_invariant: bool):
         scheduler,
         encoder,
         name="SD 2.1-base UNet + VAE (random)",
+        device=device,
         dtype=dtype_name,  # type: ignore[arg-type]
         batch_invariant=batch_invariant,
     )

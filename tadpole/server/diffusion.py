@@ -387,7 +387,7 @@ class FrozenDiffusion:
             module.requires_grad_(False).eval().to(self.device)
             if getattr(module, "dtype", self.dtype) != self.dtype:  # from_unet2d: float32
                 module.to(dtype=self.dtype)
-        if batch_invariant is None:  # on by default on the CPU, where it costs nothing
+        if batch_invariant is None:  # on by default on the CPU (see invariant.py for its cost)
             batch_invariant = self.device.type == "cpu"
         if batch_invariant:
             self._make_batch_invariant()

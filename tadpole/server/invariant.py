@@ -21,6 +21,10 @@ So every op whose kernel sees the batch runs on pieces of ONE fixed shape, whate
 
 The same holds on a GPU (fixed shapes give cuBLAS/cuDNN/SDPA one kernel each);
 `scripts/gpu_invariance.py` checks it there.
+
+Cost (`tadpole bench real-arch`, real-width model, 2-core CPU under heavy shared load): 3.1x
+s/frame in float32 and 5.3x in bfloat16 against the mode off. This CPU has no native bf16; the
+likely cause is that each fixed-shape call converts and packs its weights again (not profiled).
 """
 
 from __future__ import annotations
