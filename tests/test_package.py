@@ -93,6 +93,10 @@ def test_core_install_runs_the_client_cli_without_torch(wheel, tmp_path):
     probe = "import importlib.util as u; print([m for m in ('torch', 'diffusers', 'mujoco', " \
         "'gymnasium') if u.find_spec(m)])"  # fmt: skip
     assert run([str(bin_ / "python"), "-c", probe]).stdout.strip() == "[]"
+    pick = "from tadpole.runner import RunConfig as R, choose_scorer as c; print(c(R(), False)[1])"
+    toy = Path(run([str(bin_ / "python"), "-c", pick], cwd=tmp_path).stdout.strip())
+    assert toy.is_relative_to(tmp_path / "venv")  # the wheel's copy of the shipped toy model
+    assert (toy / "unet" / "diffusion_pytorch_model.safetensors").exists()
 
     user = tmp_path / "user"  # outside the source tree, as a user would be
     user.mkdir()
@@ -165,11 +169,11 @@ def test_core_install_runs_the_client_cli_without_torch(wheel, tmp_path):
     assert remote.stdout == local.stdout
 
 
-@pytest.mark.timeout(2400)  # torch, diffusers, MuJoCo, ... into a fresh venv, then a short run
+@pytest.mark.timeout(5400)  # torch, diffusers, MuJoCo, ... into a fresh venv, then a short run
 def test_all_extras_run_finds_the_shipped_toy_model(wheel, tmp_path):
     bin_ = make_venv(tmp_path / "venv")
-    run([str(bin_ / "pip"), "install", "-q", "torch==2.13.0"], timeout=900)  # the CPU pin
-    run([str(bin_ / "pip"), "install", "-q", f"{wheel}[all]"], timeout=900)
+    run([str(bin_ / "pip"), "install", "-q", "torch==2.13.0"], timeout=2400)  # the CPU pin
+    run([str(bin_ / "pip"), "install", "-q", f"{wheel}[all]"], timeout=2400)
     user = tmp_path / "user"
     user.mkdir()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
