@@ -21,6 +21,8 @@ services:
       - --variant=contrastive
       - --negative-prompt=a pole hanging down
       - --max-batch=${TADPOLE_MAX_BATCH:-64}
+    environment:
+      OMP_NUM_THREADS: ${TADPOLE_REWARD_THREADS:-1} # actors and learner share the cores
     volumes: !reset []
     deploy:
       replicas: 1
@@ -40,6 +42,7 @@ services:
       - --checkpoint-every=500
       - --set
       - train_steps=${TADPOLE_STEPS:-1500}
+      - seed_steps=${TADPOLE_SEED_STEPS:-1000}
       - eval_freq=750
       - eval_episodes=1
       - --exit-when-trained
