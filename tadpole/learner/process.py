@@ -174,8 +174,9 @@ class Learner:
             from tadpole.actor.envs import make_env
 
             env = make_env(config.task)
-            self.obs_dim = int(env.observation_space.shape[0])
-            self.action_dim = int(env.action_space.shape[0])
+            obs_shape, action_shape = env.observation_space.shape, env.action_space.shape
+            assert obs_shape is not None and action_shape is not None  # Box spaces
+            self.obs_dim, self.action_dim = int(obs_shape[0]), int(action_shape[0])
             self.episode_steps = config.episode_steps or int(env.max_episode_steps)
             self.prompt = config.prompt or env.default_prompt
             env.close()
