@@ -236,3 +236,13 @@ def test_score_refuses_a_prompt_longer_than_the_text_encoder(tiny_model, image):
     out = _run("score", "--prompt", "a person standing " * 6, image, "--model", tiny_model)
     assert out.returncode == 2
     assert re.search(r"prompt is \d+ tokens long; the text encoder takes 77", out.stderr)
+
+
+def test_make_tiny_model_writes_an_fp16_only_snapshot(tmp_path):
+    from pathlib import Path
+
+    out = _run("make-tiny-model", str(tmp_path / "m"), "--fp16")
+    assert out.returncode == 0, out.stderr
+    assert "fp16-variant files only" in out.stdout
+    for part in ("unet", "vae", "text_encoder"):
+        assert weights_variant(Path(tmp_path / "m" / part)) == "fp16"
