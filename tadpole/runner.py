@@ -225,8 +225,8 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
             "diffusion",
             str(TOY_MODEL),
             (
-                "the project's toy cartpole model (trained on rendered cartpole frames, ships in "
-                "the toy model shipped in the package) fits this task and runs on a CPU"
+                "the project's toy cartpole model (trained on rendered cartpole frames, shipped "
+                "in the package) fits this task and runs on a CPU"
             ),
         )
     if _model_present(SD_IMAGE_MODEL):
