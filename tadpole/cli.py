@@ -136,6 +136,7 @@ def _serve(args: argparse.Namespace) -> int:
     stop.wait()
     print("tadpole serve: shutting down", flush=True)
     grace = SHUTDOWN_GRACE_S
+    _exit_watchdog(grace + 8.0)
     http_stopper = None
     if http is not None:  # both protocols drain side by side, within one grace period
         http_stopper = threading.Thread(target=http.stop, args=(grace,), daemon=True)
@@ -151,6 +152,23 @@ def _serve(args: argparse.Namespace) -> int:
         sys.stderr.flush()
         os._exit(0)
     return 0
+
+
+def _exit_watchdog(seconds: float) -> None:
+    """End the process `seconds` from now whatever still runs (grpcio's stop, a handler
+    thread or an object's finaliser can hang the interpreter's exit): first os._exit(0) from
+    a daemon thread, and SIGALRM's default action (terminate) as the last resort."""
+    import os
+
+    def leave() -> None:
+        os.write(2, b"tadpole serve: shutdown did not finish in time; exiting\n")
+        os._exit(0)
+
+    timer = threading.Timer(seconds, leave)
+    timer.daemon = True
+    timer.start()
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.alarm(int(seconds) + 5)
 
 
 SHUTDOWN_GRACE_S = 2.0
