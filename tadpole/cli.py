@@ -31,11 +31,9 @@ def _serve(args: argparse.Namespace) -> int:
     config = from_args(ServeConfig, args)
     if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
         config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
-    metrics = None
-    if config.http_port is not None:
-        from tadpole.server.http import Metrics
+    from tadpole.server.metrics import Metrics, MetricsServer
 
-        metrics = Metrics()
+    metrics = Metrics()  # always: gRPC (image and video) and HTTP record into one registry
     allow_open = config.insecure_no_token or os.environ.get(ALLOW_NO_TOKEN_ENV, "") == "1"
     if config.token is None and not is_loopback(config.host) and not allow_open:
         print(
@@ -56,10 +54,26 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"tadpole serve: {e}", file=sys.stderr)
         return 2
+    metrics_http = None
+    if config.metrics_port is not None:  # bound first: a taken port fails before any loading
+        metrics_http = MetricsServer(
+            metrics,
+            config.host,
+            config.metrics_port,
+            tls_cert=config.tls_cert,
+            tls_key=config.tls_key,
+        )
+        try:
+            metrics_http.start()
+        except OSError as e:
+            print(f"tadpole serve: metrics port {config.metrics_port}: {e}", file=sys.stderr)
+            return 2
     try:
         port = server.start()
     except OSError as e:
         print(f"tadpole serve: {e}", file=sys.stderr)
+        if metrics_http is not None:
+            metrics_http.stop()
         return 2
     what = config.model if config.scorer == "diffusion" else "mock"
     print(
@@ -95,12 +109,21 @@ def _serve(args: argparse.Namespace) -> int:
             http_port = http.start()
         except OSError as e:
             print(f"tadpole serve: HTTP: {e}", file=sys.stderr)
+            if metrics_http is not None:
+                metrics_http.stop()
             server.stop(0)
             return 2
         print(
             f"tadpole serve: HTTP on {http.scheme}://{config.host}:{http_port} (docs at /docs)",
             flush=True,
         )
+    if metrics_http is not None:
+        where_metrics = f"at {metrics_http.url}"
+    elif http is not None:
+        where_metrics = f"at {http.scheme}://{config.host}:{http_port}/metrics"
+    else:
+        where_metrics = "off (set --metrics-port, or --http-port for /metrics there)"
+    print(f"tadpole serve: Prometheus metrics {where_metrics}", flush=True)
     if config.port_file:  # written atomically: readers never see a partial file
         tmp = Path(f"{config.port_file}.tmp")
         tmp.write_text(f"{port}\n")
@@ -113,6 +136,8 @@ def _serve(args: argparse.Namespace) -> int:
     except Exception as e:
         if http is not None:
             http.stop()
+        if metrics_http is not None:
+            metrics_http.stop()
         server.stop(0)
         if isinstance(e, ModelNotFoundError):
             print(f"tadpole serve: {e}", file=sys.stderr)
@@ -142,6 +167,8 @@ def _serve(args: argparse.Namespace) -> int:
         http_stopper = threading.Thread(target=http.stop, args=(grace,), daemon=True)
         http_stopper.start()
     clean = server.stop(grace=grace)
+    if metrics_http is not None:
+        metrics_http.stop()
     if http_stopper is not None:
         http_stopper.join(grace + 2.0)
         clean = clean and not http_stopper.is_alive()

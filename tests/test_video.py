@@ -28,11 +28,11 @@ from tadpole.server.video import (
     window_seed,
 )
 from tadpole.server.video_service import (
+    ServeConfig,
     SessionLimit,
     SessionParams,
     SessionStore,
     VideoCore,
-    VideoServeConfig,
     add_video_service,
 )
 from tadpole.server.windows import SlidingWindowReward
@@ -71,7 +71,7 @@ def video_server():
     started = []
 
     def start(scorer, **overrides) -> tuple[str, VideoCore]:
-        config = VideoServeConfig(**{"video_max_delay_ms": 1.0, **overrides})
+        config = ServeConfig(**{"max_delay_ms": 1.0, **overrides})
         core = VideoCore(scorer, config)
         server = grpc.server(futures.ThreadPoolExecutor(16))
         add_video_service(server, lambda: core)
@@ -264,7 +264,7 @@ def test_each_frame_is_answered_with_the_steps_final_as_of_it(video_server):
 
 
 def test_concurrent_sessions_share_the_model_and_stay_exact(video_server):
-    address, core = video_server(MockVideoScorer(latency_s=0.01), video_max_delay_ms=5.0)
+    address, core = video_server(MockVideoScorer(latency_s=0.01), max_delay_ms=5.0)
     results: dict[int, np.ndarray] = {}
 
     def run(i: int) -> None:
@@ -471,7 +471,7 @@ def test_score_clip_bad_input(video_server):
 
 
 def test_warmup_and_info():
-    core = VideoCore(MockVideoScorer(), VideoServeConfig(video_max_window=64))
+    core = VideoCore(MockVideoScorer(), ServeConfig(video_max_window=64))
     try:
         core.warmup()
         assert core.info.kind == "video-mock" and core.max_window == 32  # the model's limit

@@ -171,8 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     server = ServerProcess(
         ["--scorer", "mock", "--video-scorer", "mock", "--http-port", "0"]
-        + ["--mock-latency-ms", str(args.mock_latency_ms)]
-        + ["--video-mock-latency-ms", str(args.mock_latency_ms)],
+        + ["--mock-latency-ms", str(args.mock_latency_ms)],  # image and video mocks
         args.server_pythonpath,
     )
     tally = Tally()

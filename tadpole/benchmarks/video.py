@@ -26,9 +26,9 @@ def _serve(scorer, n_max: int):
     """A real gRPC server on port 0 with only the video service; (server, address, core)."""
     import grpc
 
-    from tadpole.server.video_service import VideoCore, VideoServeConfig, add_video_service
+    from tadpole.server.video_service import ServeConfig, VideoCore, add_video_service
 
-    core = VideoCore(scorer, VideoServeConfig(video_max_window=n_max, video_max_delay_ms=1.0))
+    core = VideoCore(scorer, ServeConfig(video_max_window=n_max, max_delay_ms=1.0))
     server = grpc.server(futures.ThreadPoolExecutor(8))
     add_video_service(server, lambda: core)
     port = server.add_insecure_port("127.0.0.1:0")

@@ -1,4 +1,4 @@
-"""`tadpole serve` settings: the image and video reward servers' frozen configs.
+"""`tadpole serve` settings: the image and video reward server's one frozen config.
 
 Light on purpose (no torch, diffusers, MuJoCo or gymnasium import), so the CLI builds its
 parser on a core install. The server modules re-export these names.
@@ -25,57 +25,13 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class VideoServeConfig:
-    """The video reward service (Video-TADPoLe): model, sessions, batching, defaults."""
+class ServeConfig:
+    """`tadpole serve`: the reward server (images; video windows with --video-scorer).
 
-    video_scorer: Literal["off", "mock", "diffusion"] = field(
-        default="off", metadata={"help": "video scorer: off, mock (no model) or diffusion"}
-    )
-    video_model: str = field(
-        default=VIDEO_BASE_MODEL,
-        metadata={"help": "AnimateDiff pipeline folder, or SD 1.5-class base folder / Hub id"},
-    )
-    video_motion_adapter: str | None = field(
-        default=None,
-        metadata={"help": f"MotionAdapter folder or Hub id for a base model ({MOTION_ADAPTER})"},
-    )
-    video_uncond_prompt: str = field(
-        default=UNCOND_PROMPT_VIDEO, metadata={"help": "unconditional (negative) prompt"}
-    )
-    video_max_sessions: int = field(
-        default=32, metadata={"help": "concurrent video sessions (streams) before refusing"}
-    )
-    video_idle_timeout_s: float = field(
-        default=60.0, metadata={"help": "drop a session after this long without a message"}
-    )
-    video_start_timeout_s: float = field(
-        default=5.0, metadata={"help": "refuse a stream whose start message is not in by then"}
-    )
-    video_max_window: int = field(default=16, metadata={"help": "largest window size n"})
-    video_max_episode_frames: int = field(
-        default=10_000, metadata={"help": "frames per streamed episode"}
-    )
-    video_max_clip_frames: int = field(default=256, metadata={"help": "frames per ScoreClip"})
-    video_max_batch_frames: int = field(
-        default=64, metadata={"help": "window frames (windows x n) per UNet call"}
-    )
-    video_encode_batch: int = field(default=32, metadata={"help": "frames per VAE call"})
-    video_max_delay_ms: float = field(
-        default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
-    )
-    video_noise_range: tuple[int, int] = field(
-        default=NOISE_RANGE_VIDEO, metadata={"help": "default noise-level range [low, high)"}
-    )
-    video_w_align: float = field(default=W_ALIGN, metadata={"help": "default w_align (w1)"})
-    video_w_rec: float = field(default=W_REC, metadata={"help": "default w_rec (w2)"})
-    video_mock_latency_ms: float = field(
-        default=0.0, metadata={"help": "mock video scorer: simulated model time per pass"}
-    )
-
-
-@dataclass(frozen=True)
-class ServeConfig(VideoServeConfig):
-    """`tadpole serve`: the reward server (images; video windows with --video-scorer)."""
+    One config for both services: the batching wait, the mock's latency and the reward
+    defaults serve images and video alike, except the noise range, whose paper default
+    differs (`noise_range` for images, `video_noise_range` for video windows).
+    """
 
     scorer: Literal["mock", "diffusion"] = field(
         default="mock", metadata={"help": "mock (no model, for tests) or diffusion"}
@@ -90,6 +46,13 @@ class ServeConfig(VideoServeConfig):
         default=None,
         metadata={"help": "also serve HTTP (FastAPI) on this port; 0 picks one; unset: off"},
     )
+    metrics_port: int | None = field(
+        default=None,
+        metadata={
+            "help": "serve Prometheus /metrics (both protocols, video included) on this port "
+            "of --host; 0 picks one; unset: on the HTTP port if --http-port is set, else off"
+        },
+    )
     port_file: str | None = field(
         default=None, metadata={"help": "write the bound port to this file once listening"}
     )
@@ -97,7 +60,11 @@ class ServeConfig(VideoServeConfig):
         default=32, metadata={"help": "noise draws (frames x noise_samples) per model call"}
     )
     max_delay_ms: float = field(
-        default=5.0, metadata={"help": "batching wait, counted from the first queued request"}
+        default=5.0,
+        metadata={
+            "help": "batching wait, counted from the first queued request (image and video "
+            "batchers)"
+        },
     )
     idle_ms: float | None = field(
         default=None,
@@ -116,7 +83,8 @@ class ServeConfig(VideoServeConfig):
         default=1024, metadata={"help": "queued requests before RESOURCE_EXHAUSTED"}
     )
     mock_latency_ms: float = field(
-        default=0.0, metadata={"help": "mock scorer: simulated model time per batch"}
+        default=0.0,
+        metadata={"help": "mock scorers (image and video): simulated model time per batch"},
     )
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:1, ..."})
     dtype: Literal["auto", "float32", "float16", "bfloat16"] = field(
@@ -130,10 +98,15 @@ class ServeConfig(VideoServeConfig):
         },
     )
     noise_range: tuple[int, int] = field(
-        default=NOISE_RANGE_IMAGE, metadata={"help": "default noise-level range [low, high)"}
+        default=NOISE_RANGE_IMAGE,
+        metadata={"help": "default noise-level range [low, high) of images (video: below)"},
     )
-    w_align: float = field(default=2000.0, metadata={"help": "default alignment weight (w1)"})
-    w_rec: float = field(default=200.0, metadata={"help": "default reconstruction weight (w2)"})
+    w_align: float = field(
+        default=W_ALIGN, metadata={"help": "default alignment weight (w1), images and video"}
+    )
+    w_rec: float = field(
+        default=W_REC, metadata={"help": "default reconstruction weight (w2), images and video"}
+    )
     noise_samples: int = field(
         default=1, metadata={"help": "default noise draws averaged per frame"}
     )
@@ -194,6 +167,46 @@ class ServeConfig(VideoServeConfig):
         default=None, metadata={"help": "PEM certificate chain: serve gRPC and HTTP over TLS"}
     )
     tls_key: str | None = field(default=None, metadata={"help": "PEM private key for --tls-cert"})
+    # --- the video reward service (Video-TADPoLe), with --video-scorer ---
+    video_scorer: Literal["off", "mock", "diffusion"] = field(
+        default="off", metadata={"help": "video scorer: off, mock (no model) or diffusion"}
+    )
+    video_model: str = field(
+        default=VIDEO_BASE_MODEL,
+        metadata={"help": "AnimateDiff pipeline folder, or SD 1.5-class base folder / Hub id"},
+    )
+    video_motion_adapter: str | None = field(
+        default=None,
+        metadata={"help": f"MotionAdapter folder or Hub id for a base model ({MOTION_ADAPTER})"},
+    )
+    video_uncond_prompt: str = field(
+        default=UNCOND_PROMPT_VIDEO, metadata={"help": "unconditional (negative) prompt"}
+    )
+    video_max_sessions: int = field(
+        default=32, metadata={"help": "concurrent video sessions (streams) before refusing"}
+    )
+    video_idle_timeout_s: float = field(
+        default=60.0, metadata={"help": "drop a session after this long without a message"}
+    )
+    video_start_timeout_s: float = field(
+        default=5.0, metadata={"help": "refuse a stream whose start message is not in by then"}
+    )
+    video_max_window: int = field(default=16, metadata={"help": "largest window size n"})
+    video_max_episode_frames: int = field(
+        default=10_000, metadata={"help": "frames per streamed episode"}
+    )
+    video_max_clip_frames: int = field(default=256, metadata={"help": "frames per ScoreClip"})
+    video_max_batch_frames: int = field(
+        default=64, metadata={"help": "window frames (windows x n) per UNet call"}
+    )
+    video_encode_batch: int = field(default=32, metadata={"help": "frames per VAE call"})
+    video_noise_range: tuple[int, int] = field(
+        default=NOISE_RANGE_VIDEO,
+        metadata={
+            "help": "default noise-level range [low, high) of video windows (--noise-range "
+            "is the images')"
+        },
+    )
 
     @property
     def limits(self) -> Limits:
@@ -215,6 +228,14 @@ class ServeConfig(VideoServeConfig):
             variant=self.variant,
             negative_prompt=self.negative_prompt,
         )
+
+    @property
+    def video_defaults(self) -> Defaults:
+        """What a video start or clip gets for the reward parameters it leaves unset: the
+        image defaults, with the video noise range."""
+        from dataclasses import replace
+
+        return replace(self.defaults, noise_range=self.video_noise_range)
 
     @property
     def max_message_bytes(self) -> int:

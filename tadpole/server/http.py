@@ -40,14 +40,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from google.protobuf import json_format
-from prometheus_client import (
-    CONTENT_TYPE_LATEST,
-    CollectorRegistry,
-    Counter,
-    Gauge,
-    Histogram,
-    generate_latest,
-)
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic.json_schema import models_json_schema
 from starlette.concurrency import run_in_threadpool
@@ -57,6 +50,7 @@ import tadpole
 from tadpole.common.serve_config import ServeConfig
 from tadpole.common.status import status_for
 from tadpole.server.auth import http_token_guard, read_tls_files
+from tadpole.server.metrics import Metrics
 from tadpole.server.requests import MAX_WEIGHT, InvalidRequest, merge_reward_values
 from tadpole.server.reward import VARIANTS
 from tadpole.server.scorer import FrameTerms, ScoreJob
@@ -81,79 +75,6 @@ INLINE_DECODE_BYTES = 1 << 20
 """Bodies up to this size are decoded on the event loop; larger ones in a worker thread."""
 
 LOADING = "the model is still loading; retry"
-
-
-# --- metrics -------------------------------------------------------------------------------
-
-
-class Metrics:
-    """Prometheus metrics for every protocol shell, in a registry of their own (not the global).
-
-    The HTTP app records its requests; the gRPC servicer can call `observe_request` too, and
-    `observe_batch` fits `DynamicBatcher`'s `on_batch(n_items, units, seconds)` callback.
-    """
-
-    def __init__(self, registry: CollectorRegistry | None = None):
-        self.registry = registry if registry is not None else CollectorRegistry()
-        r = self.registry
-        self.requests = Counter(
-            "tadpole_requests",
-            "Score requests by protocol and status code",
-            ["protocol", "code"],
-            registry=r,
-        )
-        self.latency = Histogram(
-            "tadpole_request_seconds",
-            "Score request latency, seconds",
-            ["protocol"],
-            buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30),
-            registry=r,
-        )
-        self.frames = Counter(
-            "tadpole_frames_scored", "Frames scored, by protocol", ["protocol"], registry=r
-        )
-        powers = tuple(float(2**i) for i in range(11))  # 1 .. 1024
-        self.batch_units = Histogram(
-            "tadpole_batch_units",
-            "Noise draws (frames x noise_samples) per model call",
-            buckets=powers,
-            registry=r,
-        )
-        self.batch_requests = Histogram(
-            "tadpole_batch_requests", "Requests per model call", buckets=powers, registry=r
-        )
-        self.batch_seconds = Histogram(
-            "tadpole_batch_seconds", "Model time per batch, seconds", registry=r
-        )
-        self.queue_depth = Gauge(
-            "tadpole_queue_depth", "Requests waiting in the batcher's queue", registry=r
-        )
-
-    def observe_request(self, protocol: str, status: str, seconds: float, frames: int) -> None:
-        """One finished score request; `frames` is the number scored (0 when it failed)."""
-        self.requests.labels(protocol, status).inc()
-        self.latency.labels(protocol).observe(seconds)
-        if frames:
-            self.frames.labels(protocol).inc(frames)
-
-    def observe_batch(self, requests: int, units: int, seconds: float) -> None:
-        """One model call of the batcher (`DynamicBatcher.on_batch`)."""
-        self.batch_requests.observe(requests)
-        self.batch_units.observe(units)
-        self.batch_seconds.observe(seconds)
-
-    def track_queue_depth(self, depth: Callable[[], float]) -> None:
-        """Read the queue-depth gauge from `depth()` at every scrape."""
-        self.queue_depth.set_function(depth)
-
-    def attach(self, core: ScoringCore) -> None:
-        """Record `core`'s batches, unless its batcher already reports to someone else."""
-        if core.batcher.on_batch is None:
-            core.batcher.on_batch = self.observe_batch
-
-    def render(self) -> bytes:
-        """The registry in Prometheus text format."""
-        return generate_latest(self.registry)
 
 
 # --- bodies (also the OpenAPI schemas) -----------------------------------------------------

@@ -42,7 +42,7 @@ log = logging.getLogger("tadpole.server")
 
 
 class RequestMetrics(Protocol):
-    """What the servers report to (tadpole.server.http.Metrics fits)."""
+    """What the servers report to (tadpole.server.metrics.Metrics fits)."""
 
     def observe_request(self, protocol: str, status: str, seconds: float, frames: int) -> None: ...
 
@@ -50,6 +50,9 @@ class RequestMetrics(Protocol):
 
 
 SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
+
+_SCORING_PROTOCOLS = {"Score": "grpc", "ScoreVideo": "grpc-video", "ScoreClip": "grpc-clip"}
+"""The scoring methods, by name, and the `protocol` label their metrics carry."""
 
 STOP_BOUND_S = 2.0
 """How long `RewardServer.stop` waits past its grace period for grpcio to confirm."""
@@ -351,7 +354,9 @@ class RewardServer:
             RewardServicer(lambda: self.core, metrics, self.admission), self.grpc
         )
         self.video_core: VideoCore | None = None
-        add_video_service(self.grpc, lambda: self.video_core, admission=self.admission)
+        add_video_service(
+            self.grpc, lambda: self.video_core, admission=self.admission, metrics=metrics
+        )
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
         self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
         self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.NOT_SERVING)
@@ -372,8 +377,9 @@ class RewardServer:
             return [safe]
 
         def rejected(method: str) -> None:
-            if self.metrics is not None and method.endswith("/Score"):
-                self.metrics.observe_request("grpc", "UNAUTHENTICATED", 0.0, 0)
+            protocol = _SCORING_PROTOCOLS.get(method.rsplit("/", 1)[-1])
+            if self.metrics is not None and protocol is not None:
+                self.metrics.observe_request(protocol, "UNAUTHENTICATED", 0.0, 0)
 
         return [
             safe,

@@ -26,13 +26,13 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent import futures
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import grpc
 import numpy as np
 import torch
 
-from tadpole.common.serve_config import VideoServeConfig
+from tadpole.common.serve_config import ServeConfig
 from tadpole.common.status import SessionLimit as SessionLimit
 from tadpole.common.status import abort, deadline_of
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
@@ -60,19 +60,22 @@ from tadpole.server.video import (
 from tadpole.server.windows import ALIGNMENTS, Alignment, SlidingWindowReward, Window
 from tadpole.wire import WireError, decode_frames
 
+if TYPE_CHECKING:
+    from tadpole.server.service import RequestMetrics
+
 log = logging.getLogger("tadpole.server.video")
 
 VIDEO_SERVICE_NAME = video_pb2.DESCRIPTOR.services_by_name["VideoRewardService"].full_name
 
 
 def build_video_scorer(
-    config: VideoServeConfig, device: str = "auto", dtype: str = "auto"
+    config: ServeConfig, device: str = "auto", dtype: str = "auto"
 ) -> VideoScorer:
     """The video scorer a config names (imports torch-heavy code only when needed)."""
     if config.video_scorer == "mock":
         from tadpole.server.video import MockVideoScorer
 
-        return MockVideoScorer(latency_s=config.video_mock_latency_ms / 1000.0)
+        return MockVideoScorer(latency_s=config.mock_latency_ms / 1000.0)
     if config.video_scorer == "off":
         raise ValueError("the video scorer is off")
     from tadpole.server.video import VideoDiffusionScorer
@@ -263,7 +266,7 @@ class _BatchedScorer:
 class VideoCore:
     """The video scorer behind two batchers (VAE, UNet) and the session store."""
 
-    def __init__(self, scorer: VideoScorer, config: VideoServeConfig, limits: Limits | None = None):
+    def __init__(self, scorer: VideoScorer, config: ServeConfig, limits: Limits | None = None):
         self.scorer = scorer
         self.config = config
         self.limits = limits or Limits()
@@ -272,7 +275,7 @@ class VideoCore:
         self.stats = VideoStats()
         self.closing = threading.Event()
         """Set by close_all: open streams end (UNAVAILABLE) instead of waiting for clients."""
-        delay = config.video_max_delay_ms / 1000.0
+        delay = config.max_delay_ms / 1000.0
         queue_size = 4 * config.video_max_sessions + 64  # a session waits on one job at a time
         self.encoder: DynamicBatcher[EncodeJob, torch.Tensor] = DynamicBatcher(
             scorer.encode,
@@ -345,10 +348,7 @@ class VideoCore:
     @property
     def defaults(self) -> Defaults:
         """What a video start or clip gets for the reward parameters it leaves unset."""
-        c = self.config
-        return Defaults(
-            noise_range=c.video_noise_range, w_align=c.video_w_align, w_rec=c.video_w_rec
-        )
+        return self.config.video_defaults
 
     def open(self, params: SessionParams, cancel: Callable[[], object] | None = None):
         """A new session; raises SessionLimit."""
@@ -518,16 +518,34 @@ def _opt(msg, name: str):
     return getattr(msg, name) if msg.HasField(name) else None
 
 
+@dataclass
+class _Taken:
+    """Frames a stream has taken so far, and whether it was recorded (for its metrics)."""
+
+    frames: int = 0
+    recorded: bool = False
+
+
 def _steps(finals: list[tuple[int, float]]) -> dict:
     return {"steps": [k for k, _ in finals], "rewards": [r for _, r in finals]}
 
 
 class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
-    """gRPC shell: decode, validate, drive the session, encode."""
+    """gRPC shell: decode, validate, drive the session, encode.
 
-    def __init__(self, ready: Callable[[], VideoCore | None], admission: Admission | None = None):
+    With `metrics`, each stream is recorded once it ends (`"grpc-video"`: its status, its
+    length, the frames it took) and each ScoreClip as one call (`"grpc-clip"`).
+    """
+
+    def __init__(
+        self,
+        ready: Callable[[], VideoCore | None],
+        admission: Admission | None = None,
+        metrics: RequestMetrics | None = None,
+    ):
         self._ready = ready
         self._admission = admission
+        self._metrics = metrics
         self._streams = 0
         self._lock = threading.Lock()
 
@@ -557,17 +575,43 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
         assert core is not None
         return core
 
-    def ScoreVideo(self, request_iterator, context: grpc.ServicerContext):
-        core = self._core(context)
-        refused = self._take_stream(core)
-        if refused is not None:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry later")
-        try:
-            yield from self._stream(core, request_iterator, context)
-        finally:
-            self._end_stream()
+    def _observe(self, protocol: str, code: grpc.StatusCode, started: float, frames: int) -> None:
+        if self._metrics is not None:
+            seconds = time.perf_counter() - started
+            self._metrics.observe_request(protocol, code.name, seconds, frames)
 
-    def _stream(self, core: VideoCore, request_iterator, context: grpc.ServicerContext):
+    def ScoreVideo(self, request_iterator, context: grpc.ServicerContext):
+        started, taken = time.perf_counter(), _Taken()
+
+        def record(code: grpc.StatusCode) -> None:  # once per stream
+            if not taken.recorded:
+                taken.recorded = True
+                self._observe("grpc-video", code, started, taken.frames)
+
+        try:
+            core = self._core(context)
+            refused = self._take_stream(core)
+            if refused is not None:
+                context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry later")
+            try:
+                for response in self._stream(core, request_iterator, context, taken):
+                    if response.done:  # recorded before the client can see its end
+                        record(grpc.StatusCode.OK)
+                    yield response
+            finally:
+                self._end_stream()
+            # no end message: the client went away (a normal end was recorded above)
+            record(grpc.StatusCode.CANCELLED)
+        except GeneratorExit:  # grpcio closed the stream (client gone)
+            record(grpc.StatusCode.CANCELLED)
+            raise
+        except BaseException:  # aborted: the status is set before the client sees it
+            record(context.code() or grpc.StatusCode.UNKNOWN)
+            raise
+
+    def _stream(
+        self, core: VideoCore, request_iterator, context: grpc.ServicerContext, taken: _Taken
+    ):
         idle_s = core.config.video_idle_timeout_s
         start_s = core.config.video_start_timeout_s
         inbox = _Inbox(request_iterator)
@@ -625,6 +669,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                         list(message.frame.shape),
                         deadline_of(context),
                     )
+                    taken.frames += 1
                     yield video_pb2.VideoResponse(frames=session.agg.frames, **_steps(finals))
                 elif kind == "end":
                     finals = self._call(context, core.finish, session, deadline_of(context))
@@ -670,6 +715,16 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
             abort(context, e)
 
     def ScoreClip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
+        started = time.perf_counter()
+        try:
+            response = self._admitted_clip(request, context)
+        except BaseException:
+            self._observe("grpc-clip", context.code() or grpc.StatusCode.UNKNOWN, started, 0)
+            raise
+        self._observe("grpc-clip", grpc.StatusCode.OK, started, len(response.rewards))
+        return response
+
+    def _admitted_clip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
         core = self._core(context)
         admission, nbytes = self._admission, len(request.frames)
         if admission is None:
@@ -740,6 +795,7 @@ def add_video_service(
     ready: Callable[[], VideoCore | None],
     *,
     admission: Admission | None = None,
+    metrics: RequestMetrics | None = None,
 ) -> None:
     """Attach the video servicer to a grpc.server; `ready()` is None while the model loads.
 
@@ -748,5 +804,5 @@ def add_video_service(
     server's scoring calls, so that the reserve of threads stays free for health and GetInfo.
     """
     video_pb2_grpc.add_VideoRewardServiceServicer_to_server(
-        VideoRewardServicer(ready, admission), grpc_server
+        VideoRewardServicer(ready, admission, metrics), grpc_server
     )
