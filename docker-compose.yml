@@ -59,6 +59,9 @@ services:
       - --prompt=${TADPOLE_PROMPT:-a person standing}
       - --run-dir=/runs/${TADPOLE_RUN:-humanoid-stand}
       - --device=cuda
+    environment:
+      # LearnerService needs the same bearer token (the actors send it; health stays open)
+      TADPOLE_TOKEN: ${TADPOLE_TOKEN:?set TADPOLE_TOKEN, the reward server's bearer token}
     volumes:
       - ./runs:/runs
     deploy:

@@ -20,7 +20,9 @@ RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
         libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=wheel /dist /dist
-RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[sim]" \
+# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml)
+ARG EXTRAS=sim
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" \
     && rm -rf /dist \
     && python -c 'import tadpole.actor.process, mujoco, dm_control' && tadpole actor --help >/dev/null
 WORKDIR /work

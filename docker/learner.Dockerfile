@@ -26,7 +26,9 @@ RUN pip wheel -q --no-deps ${WHEELS:+--no-index --find-links $WHEELS} -w /dist /
 FROM base
 ARG WHEELS=
 COPY --from=wheel /dist /dist
-RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[learn]" \
+# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml)
+ARG EXTRAS=learn
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" \
     && rm -rf /dist \
     && python -c 'import tadpole.learner.process' && tadpole learn --help >/dev/null
 WORKDIR /work

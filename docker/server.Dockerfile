@@ -27,7 +27,9 @@ FROM base
 ARG WHEELS=
 ENV HF_HOME=/hf HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 COPY --from=wheel /dist /dist
-RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[server]" \
+# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml)
+ARG EXTRAS=server
+RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" \
     && rm -rf /dist \
     && mkdir /models \
     && ln -s "$(python -c 'import pathlib, tadpole.models as m; print(pathlib.Path(m.__file__).parent)')/toy-cartpole" /models/toy-cartpole \

@@ -442,9 +442,9 @@ class RayRun(Run):
     """
 
     def __init__(self, plan: Plan, run_dir: Path, resources: dict[str, dict[str, float]]):
-        super().__init__(plan, run_dir)
         # servers listen beyond loopback on a cluster: never without a token
         token = os.environ.setdefault("TADPOLE_TOKEN", secrets.token_urlsafe(24))
+        super().__init__(plan, run_dir)
         self.job = RayJob(run=self, resources=resources, env={"TADPOLE_TOKEN": token})
         self.target = self.cfg.actors
         self.placement_path = run_dir / "placement.json"

@@ -626,12 +626,19 @@ class Run:
         if self._learner_stub is None:  # one channel; it reconnects across learner restarts
             self._learner_channel = grpc.insecure_channel(self.learner_address)
             self._learner_stub = learner_pb2_grpc.LearnerServiceStub(self._learner_channel)
+        from tadpole.common.auth import TOKEN_ENV
+        from tadpole.common.channels import auth_metadata
+
+        metadata = auth_metadata(os.environ.get(TOKEN_ENV) or None)  # the children's token
         try:
-            info = self._learner_stub.GetInfo(learner_pb2.LearnerInfoRequest(), timeout=5.0)
+            info = self._learner_stub.GetInfo(
+                learner_pb2.LearnerInfoRequest(), timeout=5.0, metadata=metadata
+            )
             self._steps = int(info.env_steps)
             self.learner_info = info  # the progress line reads the actors' steps from it
-        except grpc.RpcError:
-            pass
+        except grpc.RpcError as e:
+            if e.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+                raise RunFailed(f"the learner refused the run's own call: {e.details()}") from None
         return self._steps
 
     def check(self) -> None:

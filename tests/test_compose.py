@@ -99,11 +99,12 @@ def test_builds_take_a_wheelhouse_and_the_images_keep_only_their_extras():
     services = resolved({"TADPOLE_WHEELS": "http://127.0.0.1:9/"})["services"]
     for name in ("reward", "learner", "actor"):
         assert services[name]["build"]["args"] == {"WHEELS": "http://127.0.0.1:9/"}, name
-    extras = {"server": "[server]", "learner": "[learn]", "actor": "[sim]"}
+    extras = {"server": "server", "learner": "learn", "actor": "sim"}
     for name, extra in extras.items():
         text = (ROOT / "docker" / f"{name}.Dockerfile").read_text()
         install = [line for line in text.splitlines() if "/dist/*.whl)" in line]
-        assert len(install) == 1 and extra in install[0], name
+        assert len(install) == 1 and "[$EXTRAS]" in install[0], name
+        assert f"ARG EXTRAS={extra}\n" in text, name  # by default, only its own extra
         assert "COPY tadpole /src/tadpole" in text  # only in the wheel-building stage
         assert "WORKDIR /src" not in text, "no source tree where the package is imported"
     assert "torch==" not in (ROOT / "docker" / "actor.Dockerfile").read_text()
