@@ -1,4 +1,4 @@
-"""The episode codec (tadpole.common.episodes): round trips, every validation error, hostile bytes."""
+"""The episode codec (tadpole.common.episodes): round trips, validation errors, hostile bytes."""
 
 from __future__ import annotations
 
