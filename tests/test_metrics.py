@@ -130,6 +130,42 @@ def test_unauthenticated_video_calls_are_counted():
         server.stop(0)
 
 
+def test_a_stream_the_client_cancels_is_counted_once_as_cancelled():
+    import threading
+
+    metrics = Metrics()
+    server = RewardServer(ServeConfig(port=0, warmup=False, video_scorer="mock"), metrics=metrics)
+    port = server.start()
+    recorded = threading.Event()
+    observe = metrics.observe_request
+
+    def spy(protocol: str, status: str, seconds: float, frames: int) -> None:
+        observe(protocol, status, seconds, frames)  # the real recorder, then a gate for the test
+        if protocol == "grpc-video":
+            recorded.set()
+
+    metrics.observe_request = spy  # type: ignore[method-assign]
+    frame = np.zeros((32, 32, 3), np.uint8)
+    try:
+        with RewardClient(f"127.0.0.1:{port}", timeout_s=30) as client:
+            client.wait_ready(60)
+            session = client.video_session(PROMPT, 4, 1, seed=0)
+            session.send(frame, wait=True)
+            session.send(frame, wait=True)
+            session.close()  # mid-episode: cancels the stream
+            assert recorded.wait(60)
+        page = {
+            (s.name, tuple(sorted(s.labels.items()))): s.value
+            for family in text_string_to_metric_families(metrics.render().decode())
+            for s in family.samples
+        }
+        assert requests(page, "grpc-video", "CANCELLED") == 1
+        assert requests(page, "grpc-video") == 0
+        assert frames_scored(page, "grpc-video") == 2
+    finally:
+        server.stop(0)
+
+
 # --- the command line: real `tadpole serve` processes ------------------------------------------
 
 
