@@ -151,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     from tadpole.benchmarks.common import served
 
     probe = make_env(a.env, render_size=a.size)
-    obs_dim, action_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
+    obs_shape, action_shape = probe.observation_space.shape, probe.action_space.shape
+    assert obs_shape is not None and action_shape is not None  # Box spaces
+    obs_dim, action_dim = obs_shape[0], action_shape[0]
     probe.close()
     learner, learner_address = _random_learner_server(obs_dim, action_dim, a.env)
     ticker = None

@@ -52,7 +52,8 @@ def main(argv: list[str] | None = None) -> int:
             def remote() -> None:
                 client.score(frames, "a person standing", seeds)
 
-            local(), remote()  # warm both paths
+            local()  # warm both paths
+            remote()
             rates: dict[str, list[float]] = {"in-process": [], "gRPC": []}
             for _ in range(a.rounds):
                 for name, fn in (("in-process", local), ("gRPC", remote)):

@@ -50,7 +50,8 @@ def _step_rate(name: str, agent_steps: int) -> tuple[float, float]:
     env = make_env(name, render_size=SMALL_SIZE, render_quality="fast")
     try:
         rng = np.random.default_rng(0)
-        actions = rng.uniform(-1, 1, (agent_steps, *env.action_space.shape))
+        shape = env.action_space.shape or ()
+        actions = rng.uniform(-1, 1, (agent_steps, *shape))
         env.reset()
         sim_steps = 0
         start = time.perf_counter()

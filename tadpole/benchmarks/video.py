@@ -63,11 +63,13 @@ def cpu_main(a: argparse.Namespace) -> int:
     import grpc
     import numpy as np
 
+    from tadpole.server.mock import MockScorer
     from tadpole.server.video import MockVideoScorer, VideoDiffusionScorer, make_tiny_video_model
 
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (a.frames, a.size, a.size, 3), dtype=np.uint8)
     with tempfile.TemporaryDirectory() as tmp:
+        scorer: MockScorer | VideoDiffusionScorer
         if a.scorer == "mock":
             scorer = MockVideoScorer()
         else:

@@ -446,7 +446,7 @@ async def _result(
 ) -> FrameTerms:
     """Await the batcher's future; dropping the work if the client leaves or time runs out."""
     result = asyncio.wrap_future(future)
-    gone = asyncio.ensure_future(_until_disconnected(request))
+    gone: asyncio.Future[Any] = asyncio.ensure_future(_until_disconnected(request))
     try:
         done, _ = await asyncio.wait(
             {result, gone}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
