@@ -497,7 +497,12 @@ def test_a_body_shorter_than_its_content_length_is_408(serve):
             b"POST /v1/score HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
             b'Content-Length: 1000\r\n\r\n{"prompt": '
         )
-        answer = conn.recv(65536)
+        answer = b""
+        while b"not received within" not in answer:  # head and body may come in two reads
+            chunk = conn.recv(65536)
+            if not chunk:
+                break
+            answer += chunk
         assert answer.startswith(b"HTTP/1.1 408") and b"not received within 0.3 s" in answer
         assert server.core.admission.bytes == 0  # its reserved bytes were released
     finally:
