@@ -39,8 +39,8 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def ray_start(*args: str) -> None:
-    common = ["--node-ip-address", NODE_IP, "--num-cpus", "2",
+def ray_start(cpus: int, *args: str) -> None:
+    common = ["--node-ip-address", NODE_IP, "--num-cpus", str(cpus),
               "--object-store-memory", str(80 * 2**20), "--disable-usage-stats"]  # fmt: skip
     out = subprocess.run([RAY, "start", *args, *common], env=ENV, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
@@ -51,9 +51,9 @@ def cluster():
     port = free_port()
     address = f"{NODE_IP}:{port}"
     try:
-        ray_start("--head", "--port", str(port), "--resources", '{"gpu_node": 2}',
+        ray_start(2, "--head", "--port", str(port), "--resources", '{"gpu_node": 2}',
                   "--include-dashboard=false")  # fmt: skip
-        ray_start("--address", address, "--resources", '{"cpu_node": 2}')
+        ray_start(3, "--address", address, "--resources", '{"cpu_node": 3}')  # 3 actors
         yield address
     finally:
         subprocess.run([RAY, "stop", "--force"], env=ENV, capture_output=True)
@@ -85,7 +85,7 @@ def episodes(run_dir: Path) -> list:
 
 
 @pytest.mark.timeout(1500)
-def test_job_on_two_nodes_places_roles_restarts_processes_and_loses_nothing(cluster, tmp_path):
+def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster, tmp_path):
     import ray
 
     run_dir, log = tmp_path / "run", tmp_path / "run.log"
@@ -115,6 +115,12 @@ def test_job_on_two_nodes_places_roles_restarts_processes_and_loses_nothing(clus
         assert placed == {"reward-0": "gpu", "learner": "gpu", "actor-0": "cpu",
                           "actor-1": "cpu"}, placed  # fmt: skip
 
+        # more actors while it runs: `tadpole scale RUN --actors 3`, placed on the CPU node
+        scale = [sys.executable, "-m", "tadpole", "scale", str(run_dir), "--actors", "3"]
+        assert subprocess.run(scale, env=ENV, capture_output=True).returncode == 0
+        added = wait_for("a third actor", lambda: placement(run_dir).get("actor-2"), proc, log)
+        assert kind[added["node_id"]] == "cpu", added
+
         wait_for("two episodes", lambda: len(episodes(run_dir)) >= 2, proc, log)
         for name in ("actor-0", "reward-0"):  # kill the Ray worker process of each
             os.kill(placement(run_dir)[name]["worker_pid"], signal.SIGKILL)
@@ -136,10 +142,10 @@ def test_job_on_two_nodes_places_roles_restarts_processes_and_loses_nothing(clus
         assert sorted(numbers) == list(range(len(numbers))), (actor, numbers)
     assert {"actor-0", "actor-0~1", "actor-1"} <= set(by_actor), dict(by_actor)
     # every incarnation that stopped cleanly delivered exactly what the log holds from it
-    for name in ("actor-0", "actor-1"):
+    for name in ("actor-0", "actor-1", "actor-2"):
         text = (run_dir / "logs" / f"{name}.log").read_text()
         said = [int(n) for n in re.findall(r"tadpole actor: stopped: .*?(\d+) delivered", text)]
         assert said, text[-2000:]
-        clean = "actor-0~1" if name == "actor-0" else "actor-1"
-        assert said[-1] == len(by_actor[clean]), (name, said, dict(by_actor))
+        clean = "actor-0~1" if name == "actor-0" else name
+        assert said[-1] == len(by_actor.get(clean, [])), (name, said, dict(by_actor))
     assert (run_dir / "checkpoint").exists() and (run_dir / "plot.png").exists()
