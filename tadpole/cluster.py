@@ -424,6 +424,7 @@ def describe(placement: dict[str, dict[str, Any]], nodes: list[dict[str, Any]]) 
             and not k.startswith("accelerator_type")
         )
         port = f" port {where['port']}" if where.get("port") else ""
+        port += f", restart {where['start']}" if where.get("start") else ""
         lines.append(
             f"{name} on node {where['node_id'][:8]} ({where['host']}){port}"
             + (f" [{', '.join(custom)}]" if custom else "")
@@ -448,21 +449,26 @@ class RayRun(Run):
         self.job = RayJob(run=self, resources=resources, env={"TADPOLE_TOKEN": token})
         self.target = self.cfg.actors
         self.placement_path = run_dir / "placement.json"
+        self._announced: dict[str, int] = {}
 
     def start(self) -> None:
         print(f"tadpole run: on Ray; resources per process {self.job.resources}", flush=True)
         self.job.start(self.target)
-        self._write_placement(announce=True)
+        self._write_placement()
 
-    def _write_placement(self, announce: bool = False) -> None:
+    def _write_placement(self) -> None:
         placement = self.job.placement()
         current = {n: placement[n] for n in self.job.handles if n in placement}
         tmp = self.placement_path.with_suffix(".tmp")
         tmp.write_text(json.dumps(current, indent=2, sort_keys=True) + "\n")
         os.replace(tmp, self.placement_path)
-        if announce:
-            for line in describe(current, ray.nodes()):
+        fresh = {  # each process once per start, as it comes up
+            n: w for n, w in current.items() if self._announced.get(n) != w["start"]
+        }
+        if fresh:
+            for line in describe(fresh, ray.nodes()):
                 print(f"tadpole run: {line}", flush=True)
+            self._announced |= {n: w["start"] for n, w in fresh.items()}
 
     def check(self) -> None:
         self.job.check()
