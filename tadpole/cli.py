@@ -561,11 +561,12 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (_, _, summary) in DELEGATED.items():
         sub.add_parser(name, help=summary, add_help=False)
 
+    from tadpole.benchmarks import BENCHMARKS  # names only: no benchmark is imported
+
     p = sub.add_parser("bench", help="run a benchmark and print its figures")
     p.add_argument(
         "name",
-        help="batching | overhead | noise-samples | actor | learner | video | gpu-unet | "
-        "real-arch | all",
+        help=" | ".join([*BENCHMARKS, "all"]),
     )
     p.add_argument("rest", nargs=argparse.REMAINDER, help="benchmark options (see --help)")
     p.set_defaults(fn=_bench)
