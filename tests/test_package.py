@@ -198,7 +198,9 @@ def test_all_extras_run_finds_the_shipped_toy_model(wheel, tmp_path):
         env=env,
         timeout=900,
     )
-    site = run([str(bin_ / "python"), "-c", "import tadpole; print(tadpole.__file__)"]).stdout
+    site = run(  # from the user's folder: `python -c` puts the cwd on sys.path
+        [str(bin_ / "python"), "-c", "import tadpole; print(tadpole.__file__)"], cwd=user
+    ).stdout
     installed = Path(site.strip()).parent
     assert installed.is_relative_to(tmp_path / "venv")  # the wheel's copy, not the source tree
     toy = installed / "models" / "toy-cartpole"

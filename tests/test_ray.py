@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import secrets
 import signal
 import socket
 import subprocess
@@ -31,6 +32,9 @@ NODE_IP = "127.0.0.2"
 127.0.0.1 and localhost), so that every connection stays on loopback."""
 ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
 ENV.setdefault("MUJOCO_GL", "egl")
+# Ray >= 2.61 turns token authentication on by default: every node, the driver and this test
+# share one token (older Ray ignores these)
+ENV |= {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
 
 
 def free_port() -> int:
@@ -72,6 +76,20 @@ def wait_for(what: str, predicate, proc: subprocess.Popen, log: Path, timeout_s:
     pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
 
 
+def node_kinds(address: str) -> dict[str, str]:
+    """Node id -> "gpu" or "cpu" (its stand-in resource), asked from a driver of its own."""
+    probe = (
+        "import json, sys, ray\n"
+        "ray.init(address=sys.argv[1], log_to_driver=False)\n"
+        "print(json.dumps({n['NodeID']: 'gpu' if 'gpu_node' in n['Resources'] else 'cpu'"
+        " for n in ray.nodes() if n['Alive']}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe, address], env=ENV, capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def placement(run_dir: Path) -> dict:
     try:
         return json.loads((run_dir / "placement.json").read_text())
@@ -86,8 +104,6 @@ def episodes(run_dir: Path) -> list:
 
 @pytest.mark.timeout(1500)
 def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster, tmp_path):
-    import ray
-
     run_dir, log = tmp_path / "run", tmp_path / "run.log"
     argv = [sys.executable, "-m", "tadpole", "run", "--ray", cluster, "--scorer", "mock",
             "--task", "cartpole-swingup", "--steps", "480", "--actors", "2",
@@ -104,12 +120,7 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster
         where = wait_for("every process to start", lambda: roles <= set(placement(run_dir))
                          and placement(run_dir), proc, log)  # fmt: skip
 
-        ray.init(address=cluster, log_to_driver=False)
-        try:
-            kind = {n["NodeID"]: ("gpu" if "gpu_node" in n["Resources"] else "cpu")
-                    for n in ray.nodes() if n["Alive"]}  # fmt: skip
-        finally:
-            ray.shutdown()
+        kind = node_kinds(cluster)
         assert sorted(set(kind.values())) == ["cpu", "gpu"], kind
         placed = {name: kind[w["node_id"]] for name, w in where.items()}
         assert placed == {"reward-0": "gpu", "learner": "gpu", "actor-0": "cpu",
