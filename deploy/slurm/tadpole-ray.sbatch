@@ -29,6 +29,12 @@ RUN_DIR=${RUN_DIR:-$SLURM_SUBMIT_DIR/runs/$TASK-$SLURM_JOB_ID}
 RAY_PORT=${RAY_PORT:-6379}
 # export TADPOLE_TOKEN=...   # every reward server and client then uses this bearer token
 
+# Ray >= 2.61 authenticates every connection with one token: the same one on every node
+# (srun passes the environment on)
+export RAY_AUTH_MODE=token
+RAY_AUTH_TOKEN=${RAY_AUTH_TOKEN:-$(python3 -c 'import secrets; print(secrets.token_hex(16))')}
+export RAY_AUTH_TOKEN
+
 mapfile -t nodes < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
 head_node=${nodes[0]}
 head_ip=$(srun --nodes=1 --ntasks=1 -w "$head_node" hostname --ip-address | awk '{print $1}')
