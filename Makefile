@@ -10,7 +10,9 @@ help:
 	@echo "make setup      create .venv and install tadpole with every extra (CPU torch 2.13.0)"
 	@echo "make run        setup, then the default job: tadpole run (reward server, learner, actors)"
 	@echo "make demo       setup, build the tiny model, serve it over gRPC and score a frame"
-	@echo "make test       setup, then run the test suite (CPU, no weights, no network)"
+	@echo "make test       setup, then the default test suite (CPU, no weights, no network)"
+	@echo "make test-all   the default suite plus the slow tests: whole jobs as real processes,"
+	@echo "                wheel installs, README jobs, a two-node Ray cluster (CI runs this)"
 	@echo "make lint       ruff check + format check;  make typecheck: mypy"
 	@echo "make protos     regenerate the gRPC stubs from tadpole/protos/*.proto"
 	@echo "make bench      print the CPU benchmark figures"
@@ -31,6 +33,9 @@ demo: $(STAMP)
 	$(BIN)/python scripts/demo.py
 
 test: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest -m "not slow"
+
+test-all: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/python -m pytest
 
 lint: $(STAMP)
