@@ -9,13 +9,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-from tadpole.learner.episode_log import EpisodeLog
+from test_e2e import logged_steps, wait_for  # the e2e helpers, shared
 
 pytestmark = pytest.mark.slow
 
@@ -31,23 +29,6 @@ def run_argv(run_dir: Path, steps: int) -> list[str]:
             "--run-dir", str(run_dir), "--no-progress", "--set", "seed_steps=40",
             "batch_size=16", "num_samples=32", "num_elites=4", "iterations=1",
             "updates_per_step=0.25", "eval_freq=100000", "eval_episodes=1"]  # fmt: skip
-
-
-def logged(run_dir: Path) -> int:
-    try:
-        log = EpisodeLog(run_dir / "episodes.log", readonly=True)
-    except OSError:
-        return 0
-    steps = log.steps
-    log.close()
-    return steps
-
-
-def wait_for(predicate, timeout: float, what: str) -> None:
-    until = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < until, f"timed out waiting for {what}"
-        time.sleep(0.2)
 
 
 def actor_seed(actor_id: str) -> int:
@@ -96,7 +77,7 @@ def test_video_run_delivers_every_episode_once_with_the_offline_clip_rewards(tmp
         env=env,
     )  # fmt: skip
     try:
-        wait_for(lambda: logged(run_dir) >= 2 * EPISODE_STEPS, 300, "the first episodes")
+        wait_for(lambda: logged_steps(run_dir) >= 2 * EPISODE_STEPS, 300, "the first episodes")
         os.kill(int((run_dir / "logs" / "reward-0.pid").read_text()), signal.SIGKILL)
         out, _ = proc.communicate(timeout=900)
     finally:
