@@ -452,6 +452,10 @@ class VideoCore:
 
 _IDLE, _CLOSED, _GONE, _STOPPING = object(), object(), object(), object()
 _STOP_POLL_S = 0.2
+_CANCEL_GRACE_S = 0.5
+"""How long a stream that ended without an end message waits to learn whether the client
+cancelled: grpcio can end the request iterator of a cancelled call before it marks the call
+cancelled, so a cancel would read as a half-close (INVALID_ARGUMENT) without this wait."""
 
 SCORE_VIDEO_METHOD = "/tadpole.v1.VideoRewardService/ScoreVideo"
 """Its servicer handles unparseable messages itself (`tadpole.server.transport`)."""
@@ -616,6 +620,13 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
         start_s = core.config.video_start_timeout_s
         inbox = _Inbox(request_iterator)
         session: VideoSession | None = None
+        terminated = threading.Event()
+        if not context.add_callback(terminated.set):
+            terminated.set()  # the call already ended
+
+        def client_gone() -> bool:
+            """After the request stream ended: did the client cancel rather than half-close?"""
+            return terminated.wait(_CANCEL_GRACE_S) or not context.is_active()
 
         def next_message(timeout: float):
             message = inbox.get(timeout, core.closing)
@@ -631,7 +642,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 context.abort(
                     grpc.StatusCode.DEADLINE_EXCEEDED, f"no start message in {start_s:g} s"
                 )
-            if first is _GONE:
+            if first is _GONE or (first is _CLOSED and client_gone()):
                 return
             if first is _CLOSED:
                 context.abort(
@@ -645,7 +656,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
             yield video_pb2.VideoResponse(started=_started(session.params))
             while True:
                 message = next_message(idle_s)
-                if message is _GONE:
+                if message is _GONE or (message is _CLOSED and client_gone()):
                     return  # the client went away; finally frees the session
                 if message is _IDLE or message is _CLOSED:
                     why = (
