@@ -119,6 +119,13 @@ class RunConfig:
         default=None,
         metadata={"help": "with --video: frames per window n (unset: the task's, else 4)"},
     )
+    noise_level: Literal["episode", "frame"] = field(
+        default="episode",
+        metadata={
+            "help": "episode: one noise level t per episode for every frame (the authors' "
+            "draw); frame: t drawn per frame"
+        },
+    )
     render_size: int | None = field(
         default=None, metadata={"help": "frame side (unset: 64 on CPU, the task's size on GPU)"}
     )
@@ -538,6 +545,8 @@ class Run:
             argv += ["--video"]
             if c.video_window:
                 argv += ["--video-window", str(c.video_window)]
+        if c.noise_level != "episode":
+            argv += ["--noise-level", c.noise_level]
         repeat = c.action_repeat or default_action_repeat(c.task)
         if repeat:
             argv += ["--action-repeat", str(repeat)]

@@ -14,6 +14,7 @@ import pytest
 
 from tadpole.common import lifeline
 from tadpole.common.threads import budget_for, env_for, parse_budget
+from tadpole.actor.config import ActorConfig
 from tadpole.runner import Child, Run, RunConfig, given_options, make_plan
 
 
@@ -137,3 +138,15 @@ def test_thread_budgets_from_cores_and_roles(tmp_path):
                           "OPENBLAS_NUM_THREADS": "2"}  # fmt: skip
     run_threads = _run(tmp_path, threads="learner=2").threads
     assert run_threads.learner == 2 and "--threads learner=2" in run_threads.describe()
+
+
+@pytest.mark.parametrize("level", ["episode", "frame"])
+def test_the_runs_noise_level_reaches_every_actor(tmp_path, level):
+    from tadpole.actor.process import build_parser
+    from tadpole.config import from_args
+
+    run = _run(tmp_path, noise_level=level)
+    argv = run.actor_argv(0, "127.0.0.1:1", "127.0.0.1:2")
+    module = argv.index("tadpole.actor.process")
+    actor = from_args(ActorConfig, build_parser().parse_args(argv[module + 1 :]))
+    assert actor.noise_level == level
