@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from tadpole.common import lifeline
+from tadpole.common.tasks import reports_success
 from tadpole.common.threads import ThreadBudget, budget_for, env_for, parse_budget
 from tadpole.config import ArgumentParser, add_arguments, from_args
 
@@ -727,6 +728,15 @@ def _mean(rows: list[dict[str, str]], key: str, last: int = 10) -> float:
     return sum(values) / len(values) if values else float("nan")
 
 
+def eval_panel(task: str) -> tuple[str, str]:
+    """The eval.csv column the plot shows per evaluation round, and the panel's title: the
+    success rate where the task reports success (Meta-World), else the mean ground-truth
+    return (dm_control tasks have no success signal: a rate would read 0 however well)."""
+    if reports_success(task):
+        return "success_rate", "evaluation success rate (n = episodes)"
+    return "gt_return", "evaluation ground-truth return, round mean (n = episodes)"
+
+
 def plot(run_dir: Path) -> Path | None:
     """Text reward and ground-truth return per episode over env steps, as RUN_DIR/plot.png."""
     rows = read_metrics(run_dir)
@@ -737,11 +747,12 @@ def plot(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    seed_steps, heading = 0, ""
+    seed_steps, heading, task = 0, "", ""
     if (run_dir / "learner.json").exists():
         doc = json.loads((run_dir / "learner.json").read_text())
         seed_steps = int(doc["tdmpc"]["seed_steps"])
-        heading = f"{doc['learn']['task']}: {doc['prompt']!r}"
+        task = doc["learn"]["task"]
+        heading = f"{task}: {doc['prompt']!r}"
     if (run_dir / "run.json").exists():
         plan = json.loads((run_dir / "run.json").read_text())
         heading += f" | {plan['scorer']} scorer"
@@ -767,16 +778,18 @@ def plot(run_dir: Path) -> Path | None:
         ax.set_xlabel("env steps received by the learner")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    if rounds:  # the success rate of each evaluation round, with its episode count
+    if rounds:  # each evaluation round's success rate (or mean return), with its episode count
         ax = axes[2]
+        column, title = eval_panel(task)
         xs = [int(float(r["env_steps"])) for r in rounds]
-        ys = [float(r["success_rate"]) for r in rounds]
+        ys = [float(r[column]) for r in rounds]
         ax.plot(xs, ys, "D-", ms=5)
         for x, y, r in zip(xs, ys, rounds, strict=True):
             ax.annotate(f"n={r['episodes']}", (x, y), textcoords="offset points", xytext=(0, 6),
                         ha="center", fontsize=7)  # fmt: skip
-        ax.set_ylim(-0.05, 1.1)
-        ax.set_title("evaluation success rate (n = episodes)")
+        if column == "success_rate":
+            ax.set_ylim(-0.05, 1.1)
+        ax.set_title(title)
         ax.set_xlabel("env steps received by the learner")
         ax.grid(alpha=0.3)
     if heading:
@@ -921,11 +934,13 @@ def execute(plan: Plan, run_dir: Path, run: Run | None = None) -> int:
     rounds = read_evaluations(run_dir)
     if rounds:
         last = rounds[-1]
+        rate = (
+            f"success rate {float(last['success_rate']):.2f}, " if reports_success(cfg.task) else ""
+        )
         print(
             f"tadpole run: {len(rounds)} evaluation round(s) in {run_dir / 'eval.csv'}; the last "
-            f"({last['source']}, at {last['env_steps']} env steps): success rate "
-            f"{float(last['success_rate']):.2f} over {last['episodes']} episode(s), gt return "
-            f"{float(last['gt_return']):.1f}",
+            f"({last['source']}, at {last['env_steps']} env steps): {rate}mean gt return "
+            f"{float(last['gt_return']):.1f} over {last['episodes']} episode(s)",
             flush=True,
         )
     print(

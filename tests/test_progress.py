@@ -106,3 +106,32 @@ def test_the_progress_line_says_what_the_learner_is_doing(acted, updates, target
 )
 def test_the_learner_is_told_the_episode_length_the_actors_run(settings, steps):
     assert actor_episode_steps(RunConfig(**settings)) == steps
+
+
+@pytest.mark.parametrize(
+    "task, column",
+    [
+        ("cartpole-swingup", "gt_return"),
+        ("humanoid-stand", "gt_return"),
+        ("mw-door-open", "success_rate"),
+    ],
+)
+def test_the_plot_shows_success_only_where_the_task_reports_it(tmp_path, task, column):
+    import json
+
+    from tadpole.runner import eval_panel, plot
+
+    assert eval_panel(task)[0] == column
+    (tmp_path / "learner.json").write_text(
+        json.dumps({"tdmpc": {"seed_steps": 100}, "learn": {"task": task}, "prompt": "p"})
+    )
+    (tmp_path / "metrics.csv").write_text(
+        "time,kind,actor_id,episode,env_steps,text_return,gt_return\n"
+        "1,train,a,0,100,1.0,10.0\n2,eval,a,0,200,2.0,20.0\n"
+    )
+    (tmp_path / "eval.csv").write_text(
+        "round,source,env_steps,updates,episodes,successes,success_rate,gt_return,text_return,time\n"
+        "1,schedule,200,100,3,1,0.3333,20.0,2.0,2\n"
+    )
+    out = plot(tmp_path)
+    assert out is not None and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
+from tadpole.actor.config import ActorConfig
 from tadpole.common import lifeline
 from tadpole.common.threads import budget_for, env_for, parse_budget
-from tadpole.actor.config import ActorConfig
 from tadpole.runner import Child, Run, RunConfig, given_options, make_plan
 
 

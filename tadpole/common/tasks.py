@@ -103,3 +103,8 @@ def task_sizes(task: str) -> TaskSizes | None:
 def video_task(task: str) -> VideoTask | None:
     """The paper's Video-TADPoLe settings for `task`, or None if it did not run it."""
     return VIDEO_TASKS.get(task)
+
+
+def reports_success(task: str) -> bool:
+    """Whether the task's env reports success (Meta-World does; dm_control tasks do not)."""
+    return task.startswith("mw-")
