@@ -734,7 +734,7 @@ def eval_panel(task: str) -> tuple[str, str]:
     return (dm_control tasks have no success signal: a rate would read 0 however well)."""
     if reports_success(task):
         return "success_rate", "evaluation success rate (n = episodes)"
-    return "gt_return", "evaluation ground-truth return, round mean (n = episodes)"
+    return "gt_return", "evaluation gt return, round mean (n = episodes)"
 
 
 def plot(run_dir: Path) -> Path | None:

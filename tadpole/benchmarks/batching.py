@@ -2,6 +2,7 @@
 per-batch latency (a GPU forward pass stand-in), with dynamic batching against --max-batch 1.
 
     tadpole bench batching [--clients 16] [--latency-ms 20] [--seconds 5] [--size 64]
+        [--max-delay-ms 5] [--settle-ms MS]
 """
 
 from __future__ import annotations
@@ -66,6 +67,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-batch", type=int, default=32)
     p.add_argument("--max-delay-ms", type=float, default=5.0)
     p.add_argument(
+        "--settle-ms",
+        type=float,
+        default=None,
+        help="the server's --settle-ms (unset: its default, 3 ms)",
+    )
+    p.add_argument(
         "--server-threads",
         choices=["one", "default"],
         default="one",
@@ -73,17 +80,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = p.parse_args(argv)
     one = a.server_threads == "one"
-    unbatched = measure(1, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms, one)
-    batched = measure(a.max_batch, a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms, one)
+    common = (a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms, one, a.settle_ms)
+    unbatched = measure(1, *common)
+    batched = measure(a.max_batch, *common)
+    settle = "default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
     print(
         f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
-        f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms, server torch threads: "
-        f"{a.server_threads}"
+        f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms, settle {settle}, "
+        f"server torch threads: {a.server_threads}"
     )
     print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
     print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
     print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")
-    ceiling = measure(a.max_batch, a.clients, 0.0, a.seconds, a.size, a.max_delay_ms, one)
+    ceiling = measure(
+        a.max_batch, a.clients, 0.0, a.seconds, a.size, a.max_delay_ms, one, a.settle_ms
+    )
     print(f"  call ceiling (same load, 0 ms model): {ceiling:8.1f} frames/s; the gain can't pass")
     print(f"  ceiling / unbatched = {ceiling / unbatched:.1f}x on this machine")
     return 0
