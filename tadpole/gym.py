@@ -14,6 +14,11 @@ Seeds are deterministic: frame `step` of episode `episode` of sub-env `index` is
 hash of `(seed, index, episode, step)`, so the same trajectory gets the same rewards from the
 same server and model, whatever else shares its batches. Episodes count resets from 0.
 
+The noise level t is drawn once per episode by default (`noise_level="episode"`, the
+authors' draw; the source noise stays fresh per frame): every frame of an episode is sent
+with one timestep seed, `timestep_seed(seed, index, episode)`, in `info["timestep_seed"]`.
+`noise_level="frame"` draws t per frame from the frame's seed.
+
 `TadpoleVectorReward` does the same for a `gymnasium.vector.VectorEnv` whose `render()` gives
 the N sub-env frames (e.g. `SyncVectorEnv` of rgb_array envs): one request per step for all N.
 """
@@ -32,6 +37,7 @@ from PIL import Image
 from tadpole.common.scoring import FrameScorer, RewardResult
 
 Mode = Literal["replace", "add"]
+NoiseLevel = Literal["episode", "frame"]
 Alignment = Literal["reset", "step"]
 Camera = int | str
 Size = int | tuple[int, int]
@@ -40,6 +46,12 @@ Size = int | tuple[int, int]
 def frame_seed(seed: int, index: int, episode: int, step: int) -> int:
     """The noise seed of one scored frame: a 64-bit hash of (seed, sub-env, episode, step)."""
     words = np.random.SeedSequence([seed, index, episode, step]).generate_state(1, np.uint64)
+    return int(words[0])
+
+
+def timestep_seed(seed: int, index: int, episode: int) -> int:
+    """The seed of one episode's noise level t: a 64-bit hash of (seed, sub-env, episode)."""
+    words = np.random.SeedSequence([0x74, seed, index, episode]).generate_state(1, np.uint64)
     return int(words[0])
 
 
@@ -120,6 +132,7 @@ class _Settings:
         size: Size | None,
         seed: int,
         score_options: Mapping[str, Any] | None,
+        noise_level: NoiseLevel = "episode",
     ):
         if not isinstance(prompt, str) or not prompt.strip():
             raise ValueError("prompt must be a non-empty string")
@@ -134,11 +147,25 @@ class _Settings:
         self.mode = mode
         self.weight = float(weight)
         self.size = frame_size(size)
+        if noise_level not in ("episode", "frame"):
+            raise ValueError(f"noise_level must be 'episode' or 'frame', got {noise_level!r}")
+        if "timestep_seeds" in (score_options or {}):
+            raise ValueError(
+                "score_options may not set timestep_seeds: the wrapper sends them "
+                "(noise_level='episode'), or none (noise_level='frame')"
+            )
         self.seed = seed
         self.score_options = dict(score_options or {})
+        self.noise_level = noise_level
 
-    def score(self, frames: np.ndarray, seeds: list[int]) -> RewardResult:
-        """One request for a (N, H, W, 3) batch."""
+    def score(
+        self, frames: np.ndarray, seeds: list[int], timestep_seeds: list[int]
+    ) -> RewardResult:
+        """One request for a (N, H, W, 3) batch; `timestep_seeds` are sent in episode mode."""
+        if self.noise_level == "episode":
+            return self.client.score(
+                frames, self.prompt, seeds, timestep_seeds=timestep_seeds, **self.score_options
+            )
         return self.client.score(frames, self.prompt, seeds, **self.score_options)
 
     def reward(self, gt: np.ndarray | float, text: np.ndarray | float) -> Any:
@@ -159,8 +186,9 @@ class TadpoleReward(gym.Wrapper):
     `mode="replace"`: reward = weight * text reward; `"add"`: env reward + weight * text
     reward. `camera` (id or name) picks the view where the env supports it (MuJoCo envs);
     `size` (int or (height, width)) resizes frames that render at another size. `seed` seeds
-    the per-frame noise (see the module docstring); `score_options` go to every `score` call
-    (`noise_range`, `w_align`, `w_rec`, `noise_samples`, `timeout_s`).
+    the per-frame noise (see the module docstring); `noise_level` draws t once per episode
+    ("episode", the default and the authors' draw) or per frame ("frame"); `score_options` go
+    to every `score` call (`noise_range`, `w_align`, `w_rec`, `noise_samples`, `timeout_s`).
     """
 
     def __init__(
@@ -175,10 +203,13 @@ class TadpoleReward(gym.Wrapper):
         size: Size | None = None,
         seed: int = 0,
         score_options: Mapping[str, Any] | None = None,
+        noise_level: NoiseLevel = "episode",
     ):
         super().__init__(env)
         _require_rgb_array(env.render_mode)
-        self.settings = _Settings(prompt, client, mode, weight, size, seed, score_options)
+        self.settings = _Settings(
+            prompt, client, mode, weight, size, seed, score_options, noise_level
+        )
         if camera is not None:
             select_camera(env, camera)
         self.episode = -1
@@ -200,7 +231,8 @@ class TadpoleReward(gym.Wrapper):
         obs, gt_reward, terminated, truncated, info = self.env.step(action)
         frame = prepare_frame(self.env.render(), self.settings.size)
         seed = frame_seed(self.settings.seed, 0, self.episode, self.episode_step)
-        result = self.settings.score(frame[None], [seed])  # (1, H, W, 3)
+        t_seed = timestep_seed(self.settings.seed, 0, self.episode)
+        result = self.settings.score(frame[None], [seed], [t_seed])  # (1, H, W, 3)
         self.episode_step += 1
         text = float(result.rewards[0])
         info = {
@@ -211,6 +243,8 @@ class TadpoleReward(gym.Wrapper):
             "rec": float(result.rec[0]),
             "reward_seed": seed,
         }
+        if self.settings.noise_level == "episode":
+            info["timestep_seed"] = t_seed
         if result.rec_negative.size:  # the contrastive variant
             info["rec_negative"] = float(result.rec_negative[0])
         return obs, self.settings.reward(float(gt_reward), text), terminated, truncated, info
@@ -240,6 +274,7 @@ class TadpoleVectorReward(VectorWrapper):
         size: Size | None = None,
         seed: int = 0,
         score_options: Mapping[str, Any] | None = None,
+        noise_level: NoiseLevel = "episode",
     ):
         super().__init__(env)
         _require_rgb_array(env.render_mode)
@@ -251,7 +286,9 @@ class TadpoleVectorReward(VectorWrapper):
                 "autoreset_mode SAME_STEP renders the next episode's first frame in place of "
                 "the last one; use NEXT_STEP (the default) or DISABLED"
             )
-        self.settings = _Settings(prompt, client, mode, weight, size, seed, score_options)
+        self.settings = _Settings(
+            prompt, client, mode, weight, size, seed, score_options, noise_level
+        )
         if camera is not None:
             sub_envs = getattr(env.unwrapped, "envs", None)
             if sub_envs is None:
@@ -297,7 +334,13 @@ class TadpoleVectorReward(VectorWrapper):
                 )
                 for i in scored
             ]
-            result = self.settings.score(frames, [int(s) for s in seeds[scored]])
+            t_seeds = [
+                timestep_seed(self.settings.seed, int(i), int(self.episodes[i])) for i in scored
+            ]
+            result = self.settings.score(frames, [int(s) for s in seeds[scored]], t_seeds)
+            if self.settings.noise_level == "episode":
+                terms["timestep_seed"] = np.zeros(n, np.uint64)
+                terms["timestep_seed"][scored] = t_seeds
             self.episode_steps[scored] += 1
             terms["text_reward"][scored] = result.rewards
             terms["align"][scored] = result.align

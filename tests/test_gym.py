@@ -24,7 +24,7 @@ import gymnasium as gym  # noqa: E402
 
 from tadpole.client import RewardClient  # noqa: E402
 from tadpole.common.scoring import InProcessScorer  # noqa: E402
-from tadpole.gym import frame_seed, prepare_frame  # noqa: E402
+from tadpole.gym import frame_seed, prepare_frame, timestep_seed  # noqa: E402
 from tadpole.protos import video_pb2  # noqa: E402
 from tadpole.server.mock import MockScorer  # noqa: E402
 from tadpole.server.scorer import ScoreJob  # noqa: E402
@@ -72,9 +72,12 @@ def pendulum(**kw) -> gym.Env:
     return gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=SIDE, height=SIDE, **kw)
 
 
-def expected(frame: np.ndarray, seed: int) -> tuple[float, float, float]:
-    """The mock server's reward, align and rec for one frame and seed, computed in-process."""
-    terms = MockScorer().score([ScoreJob(frame[None], PROMPT, np.array([seed], np.uint64))])[0]
+def expected(frame: np.ndarray, seed: int, t_seed: int | None = None) -> tuple[float, float, float]:
+    """The mock server's reward, align and rec for one frame, seed and timestep seed (None:
+    t drawn from the frame's seed), computed in-process."""
+    t_seeds = None if t_seed is None else np.array([t_seed], np.uint64)
+    job = ScoreJob(frame[None], PROMPT, np.array([seed], np.uint64), timestep_seeds=t_seeds)
+    terms = MockScorer().score([job])[0]
     return float(terms.reward[0]), float(terms.align[0]), float(terms.rec[0])
 
 
@@ -112,8 +115,9 @@ def test_replace_gives_the_server_reward_and_keeps_the_env_reward_in_info(scored
         zip(steps, truth, strict=True)
     ):
         seed = frame_seed(11, 0, 0, t)
-        text, align, rec = expected(frame, seed)
+        text, align, rec = expected(frame, seed, timestep_seed(11, 0, 0))
         assert info["reward_seed"] == seed
+        assert info["timestep_seed"] == timestep_seed(11, 0, 0)  # one t for the episode
         assert reward == pytest.approx(text, abs=1e-6)
         assert info["text_reward"] == pytest.approx(text, abs=1e-6)
         assert (info["align"], info["rec"]) == pytest.approx((align, rec), rel=1e-5)
@@ -133,7 +137,7 @@ def test_add_mode_and_weight(scored):
     finally:
         env.close()
     for t, (reward, info, frame) in enumerate(steps):
-        text, _, _ = expected(frame, frame_seed(2, 0, 0, t))
+        text, _, _ = expected(frame, frame_seed(2, 0, 0, t), timestep_seed(2, 0, 0))
         assert reward == pytest.approx(info["gt_reward"] + 0.5 * text, abs=1e-6)
         assert info["gt_reward"] == 1.0  # InvertedPendulum: 1 per step while upright
 
@@ -155,6 +159,34 @@ def test_seeds_are_deterministic_per_episode_and_step(scored):
     assert [s[0] for s in replay] == [s[0] for s in first]
     assert [s[1]["reward_seed"] for s in second] == [frame_seed(5, 0, 1, t) for t in range(4)]
     assert [s[0] for s in second] != [s[0] for s in first]
+
+
+def test_one_noise_level_per_episode_by_default_or_one_per_frame(scored):
+    """episode (default): every frame of an episode is scored at one t, a new episode gets
+    another; frame: t comes from each frame's own seed (no timestep seeds are sent)."""
+    from tadpole.client import TadpoleReward
+
+    scorer, client = scored
+    acts = actions(4)
+    per_episode = TadpoleReward(pendulum(), PROMPT, client, seed=6)
+    per_frame = TadpoleReward(pendulum(), PROMPT, client, seed=6, noise_level="frame")
+    try:
+        first, second = run_episode(per_episode, acts), run_episode(per_episode, acts)
+        framewise = run_episode(per_frame, acts)
+    finally:
+        per_episode.close()
+        per_frame.close()
+    for episode, steps in enumerate((first, second)):
+        assert {s[1]["timestep_seed"] for s in steps} == {timestep_seed(6, 0, episode)}
+        for t, (reward, _info, frame) in enumerate(steps):
+            text = expected(frame, frame_seed(6, 0, episode, t), timestep_seed(6, 0, episode))[0]
+            assert reward == pytest.approx(text, abs=1e-6)
+    assert timestep_seed(6, 0, 0) != timestep_seed(6, 0, 1)
+    for t, (reward, info, frame) in enumerate(framewise):
+        assert "timestep_seed" not in info
+        assert reward == pytest.approx(expected(frame, frame_seed(6, 0, 0, t))[0], abs=1e-6)
+    # the two draws differ: the same frames and frame seeds, another t
+    assert [s[0] for s in framewise] != pytest.approx([s[0] for s in first], abs=1e-6)
 
 
 def test_camera_and_size_on_a_tadpole_env(scored):
@@ -179,7 +211,7 @@ def test_camera_and_size_on_a_tadpole_env(scored):
         env.close()
         native.close()
     assert scorer.shapes == [(1, 32, 48, 3)]  # frames resized to (height, width)
-    text, _, _ = expected(prepare_frame(view, (32, 48)), info["reward_seed"])
+    text, _, _ = expected(prepare_frame(view, (32, 48)), info["reward_seed"], info["timestep_seed"])
     assert reward == pytest.approx(text, abs=1e-6)
 
 
@@ -219,9 +251,9 @@ def test_vector_env_costs_one_request_per_step(scored):
                 episode[i] += 1
                 step[i] = 0
                 continue
-            seed = frame_seed(9, i, episode[i], step[i])
-            assert info["reward_seed"][i] == seed
-            assert rewards[i] == pytest.approx(expected(frames[i], seed)[0], abs=1e-6)
+            seed, t_seed = frame_seed(9, i, episode[i], step[i]), timestep_seed(9, i, episode[i])
+            assert info["reward_seed"][i] == seed and info["timestep_seed"][i] == t_seed
+            assert rewards[i] == pytest.approx(expected(frames[i], seed, t_seed)[0], abs=1e-6)
             assert info["gt_reward"][i] == (0.0 if done[i] else 1.0)  # the env's own reward
             step[i] += 1
         ended = done
@@ -261,6 +293,8 @@ def test_bad_arguments_fail_clearly(scored):
         "no camera to choose": dict(camera=0),
         "size must be positive": dict(size=(0, 4)),
         "seed must be": dict(seed=-1),
+        "noise_level must be": dict(noise_level="step"),
+        "may not set timestep_seeds": dict(score_options={"timestep_seeds": [1]}),
     }
     for reason, kw in cases.items():
         args = {"env": Blank(), "prompt": PROMPT, "client": client, **kw}
@@ -301,7 +335,9 @@ def test_score_options_reach_the_server(scored):
     finally:
         env.close()
     for reward, info, frame in steps:
-        want = client.score(frame, PROMPT, [info["reward_seed"]], **options)
+        want = client.score(
+            frame, PROMPT, [info["reward_seed"]], timestep_seeds=[info["timestep_seed"]], **options
+        )
         assert reward == pytest.approx(float(want.rewards[0]), abs=1e-6)
         assert info["rec_negative"] == pytest.approx(float(want.rec_negative[0]), abs=1e-9)
 
