@@ -387,3 +387,47 @@ def test_cli_refuses_an_empty_token_and_half_tls(certs):
     for reason, child in children.items():
         out = finished(child)
         assert out.returncode == 2 and reason in out.stderr and "Traceback" not in out.stderr
+
+
+def test_an_actor_reaches_a_tls_reward_server_and_a_tls_learner(serve, certs, frames, tmp_path):
+    """`--reward-tls` and `--learner-tls` (a CA file): both of the actor's links verify their
+    server and carry the token; an unreadable CA file is one clear error."""
+    import random
+    import threading
+
+    from tadpole.actor.config import ActorConfig
+    from tadpole.actor.links import ActorError, LearnerLink, reward_client
+    from tadpole.learner.process import LearnConfig, LearnerServer
+
+    tls = {"tls_cert": certs["server"], "tls_key": certs["server_key"], "token": TOKEN}
+    server = serve(scorer="mock", **tls)
+    learner = LearnerServer(
+        LearnConfig(
+            task="cartpole-swingup",
+            run_dir=str(tmp_path / "run"),
+            port=0,
+            preset="cpu-small",
+            tensorboard=False,
+            train=False,
+            **tls,
+        )  # fmt: skip
+    )
+    port = learner.start()
+    config = ActorConfig(
+        env="cartpole-swingup", reward_server=address(server), learner=f"127.0.0.1:{port}",
+        reward_token=TOKEN, learner_token=TOKEN, reward_tls=certs["server"],
+        learner_tls=certs["server"],
+    )  # fmt: skip
+    link = LearnerLink(config, 1, random.Random(0))
+    try:
+        with reward_client(config) as client:
+            result = client.score(frames[:2], PROMPT, [0, 1])
+        np.testing.assert_allclose(result.rewards, direct_rewards(frames[:2], [0, 1]), rtol=1e-6)
+        assert link.info(threading.Event()).obs_dim == 5  # cartpole's, over TLS with the token
+    finally:
+        link.close()
+        learner.stop()
+    for field in ("reward_tls", "learner_tls"):
+        bad = ActorConfig(**{**config.__dict__, field: str(tmp_path / "missing-ca.pem")})
+        with pytest.raises(ActorError, match="cannot read the TLS CA file"):
+            reward_client(bad) if field == "reward_tls" else LearnerLink(bad, 1, random.Random(0))

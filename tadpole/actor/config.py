@@ -139,6 +139,17 @@ class ActorConfig:
         default=None,
         metadata={"help": "bearer token for the learner (unset: $TADPOLE_TOKEN)"},
     )
+    reward_tls: str | None = field(
+        default=None,
+        metadata={
+            "help": "TLS to the reward server: a CA file (PEM) to verify it with, or 'system' "
+            "for the system roots (unset: plaintext)"
+        },
+    )
+    learner_tls: str | None = field(
+        default=None,
+        metadata={"help": "TLS to the learner: a CA file (PEM), or 'system' (unset: plaintext)"},
+    )
     video: bool = field(
         default=False,
         metadata={

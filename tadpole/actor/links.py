@@ -25,7 +25,13 @@ import grpc
 import numpy as np
 
 from tadpole.actor.config import ActorConfig
-from tadpole.common.channels import RETRYABLE, auth_metadata, describe
+from tadpole.common.channels import (
+    RETRYABLE,
+    Tls,
+    auth_metadata,
+    channel_credentials,
+    describe,
+)
 from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
 from tadpole.protos import learner_pb2, learner_pb2_grpc
@@ -195,6 +201,14 @@ class Retrier:
 # --- the reward server --------------------------------------------------------------------------
 
 
+def tls_setting(value: str | None) -> Tls:
+    """An actor's `--reward-tls`/`--learner-tls`: unset is plaintext, 'system' the system
+    roots, anything else a CA file."""
+    if value is None:
+        return False
+    return True if value == "system" else value
+
+
 def reward_client(config: ActorConfig) -> Any:
     """The actor's `tadpole.client.RewardClient`: no gRPC retries (`Retrier` is the one
     retry layer) and reconnects capped at the actor's longest backoff."""
@@ -205,6 +219,7 @@ def reward_client(config: ActorConfig) -> Any:
         return RewardClient(
             addresses,
             token=config.reward_token,
+            tls=tls_setting(config.reward_tls),
             timeout_s=config.reward_timeout_s,
             retry=False,
             max_reconnect_backoff_s=config.backoff_max_s,
@@ -533,15 +548,21 @@ class LearnerLink:
         self.action_dim = action_dim
         self.address = config.learner
         max_backoff_ms = int(config.backoff_max_s * 1000)
-        self._channel = grpc.insecure_channel(
-            config.learner,
-            options=[
-                ("grpc.max_send_message_length", _MAX_MESSAGE_BYTES),
-                ("grpc.max_receive_message_length", _MAX_MESSAGE_BYTES),
-                ("grpc.initial_reconnect_backoff_ms", min(1000, max_backoff_ms)),
-                ("grpc.min_reconnect_backoff_ms", min(1000, max_backoff_ms)),
-                ("grpc.max_reconnect_backoff_ms", max_backoff_ms),
-            ],
+        options = [
+            ("grpc.max_send_message_length", _MAX_MESSAGE_BYTES),
+            ("grpc.max_receive_message_length", _MAX_MESSAGE_BYTES),
+            ("grpc.initial_reconnect_backoff_ms", min(1000, max_backoff_ms)),
+            ("grpc.min_reconnect_backoff_ms", min(1000, max_backoff_ms)),
+            ("grpc.max_reconnect_backoff_ms", max_backoff_ms),
+        ]
+        try:
+            credentials = channel_credentials(tls_setting(config.learner_tls))
+        except ValueError as e:  # an unreadable or non-PEM CA file
+            raise ActorError(f"learner {config.learner}: {e}") from None
+        self._channel = (
+            grpc.insecure_channel(config.learner, options=options)
+            if credentials is None
+            else grpc.secure_channel(config.learner, credentials, options=options)
         )
         self._stub = learner_pb2_grpc.LearnerServiceStub(self._channel)
         self._metadata = auth_metadata(config.learner_token)
