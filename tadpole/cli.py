@@ -144,14 +144,17 @@ def _serve(args: argparse.Namespace) -> int:
             return 2
         print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
-    infos = [core.scorer.info]  # every loaded model: image, then video
+    scorers = [core.scorer]  # every loaded model: image, then video
     if server.video_core is not None:
-        infos.append(server.video_core.scorer.info)
-    for info in infos:
+        scorers.append(server.video_core.scorer)
+    for scorer in scorers:
+        info = scorer.info
         model = "" if info.model == info.kind else f" {info.model}"
+        invariant = getattr(scorer, "batch_invariant", None)  # diffusion scorers only
+        mode = "" if invariant is None else f", batch-invariant {'on' if invariant else 'off'}"
         print(
             f"tadpole serve: SERVING {info.kind} scorer{model} on {info.device} "
-            f"({info.dtype}, {info.resolution}px, {info.prediction_type})",
+            f"({info.dtype}, {info.resolution}px, {info.prediction_type}{mode})",
             flush=True,
         )
     print(

@@ -188,7 +188,10 @@ def test_score_dtype_reproduces_a_bfloat16_server_and_the_banner_names_every_mod
                 break
         serving = [line for line in banner if "SERVING" in line]
         assert len(serving) == 2, banner
-        assert f"diffusion scorer {tiny_model} on cpu (bfloat16, 64px, epsilon)" in serving[0]
+        assert (
+            f"diffusion scorer {tiny_model} on cpu (bfloat16, 64px, epsilon, batch-invariant on)"
+            in serving[0]
+        )  # on by default on the CPU, and the banner says so
         assert "video" in serving[1] and "px" in serving[1]
         port = int(port_file.read_text())
         remote = _run("score", "--prompt", "a dog", image, "--server", f"127.0.0.1:{port}")
@@ -246,3 +249,14 @@ def test_make_tiny_model_writes_an_fp16_only_snapshot(tmp_path):
     assert "fp16-variant files only" in out.stdout
     for part in ("unet", "vae", "text_encoder"):
         assert weights_variant(Path(tmp_path / "m" / part)) == "fp16"
+
+
+@pytest.mark.parametrize("setting, on", [("auto", True), ("on", True), ("off", False)])
+def test_serve_batch_invariant_setting_reaches_the_scorer(tiny_model, setting, on):
+    """`tadpole serve --batch-invariant`: auto is on on the CPU; off trades it for speed."""
+    from tadpole.server.service import ServeConfig, build_scorer
+
+    config = ServeConfig(
+        scorer="diffusion", model=tiny_model, device="cpu", batch_invariant=setting
+    )
+    assert build_scorer(config).batch_invariant is on

@@ -97,6 +97,14 @@ class ServeConfig:
             "*.fp16.safetensors, upcast to --dtype), default or fp16"
         },
     )
+    batch_invariant: Literal["auto", "on", "off"] = field(
+        default="auto",
+        metadata={
+            "help": "diffusion scorers: run every batch-sensitive op on fixed-shape pieces, so a "
+            "frame's reward does not depend on its batch company (auto: on on CPU, where it "
+            "costs 3-5x; off on GPU)"
+        },
+    )
     noise_range: tuple[int, int] = field(
         default=NOISE_RANGE_IMAGE,
         metadata={"help": "default noise-level range [low, high) of images (video: below)"},
@@ -240,3 +248,8 @@ class ServeConfig:
     @property
     def max_message_bytes(self) -> int:
         return int(self.max_message_mb * 1024 * 1024)
+
+
+def batch_invariant_setting(value: str) -> bool | None:
+    """`--batch-invariant` as the scorers take it: None (auto: by device), True or False."""
+    return {"auto": None, "on": True, "off": False}[value]

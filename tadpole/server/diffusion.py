@@ -389,6 +389,8 @@ class FrozenDiffusion:
                 module.to(dtype=self.dtype)
         if batch_invariant is None:  # on by default on the CPU (see invariant.py for its cost)
             batch_invariant = self.device.type == "cpu"
+        self.batch_invariant = bool(batch_invariant)
+        """Whether batch-sensitive ops run on fixed-shape pieces (the banner says)."""
         if batch_invariant:
             self._make_batch_invariant()
         self.embed = TextEmbeddings(text_encoder, prompt_cache)

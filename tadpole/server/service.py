@@ -22,7 +22,7 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
-from tadpole.common.serve_config import ServeConfig
+from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
 from tadpole.common.status import NotReady, abort, deadline_of, time_left
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.auth import TokenInterceptor, server_credentials
@@ -71,6 +71,7 @@ def build_scorer(config: ServeConfig) -> Scorer:
         device=config.device,
         dtype=config.dtype,
         weights_variant=config.weights_variant,
+        batch_invariant=batch_invariant_setting(config.batch_invariant),
     )
 
 

@@ -32,7 +32,7 @@ import grpc
 import numpy as np
 import torch
 
-from tadpole.common.serve_config import ServeConfig
+from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
 from tadpole.common.status import SessionLimit as SessionLimit
 from tadpole.common.status import abort, deadline_of
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
@@ -86,6 +86,7 @@ def build_video_scorer(
         device=device,
         dtype=dtype,  # type: ignore[arg-type]
         uncond_prompt=config.video_uncond_prompt,
+        batch_invariant=batch_invariant_setting(config.batch_invariant),
     )
 
 
