@@ -20,7 +20,8 @@ with one timestep seed, `timestep_seed(seed, index, episode)`, in `info["timeste
 `noise_level="frame"` draws t per frame from the frame's seed.
 
 `TadpoleVectorReward` does the same for a `gymnasium.vector.VectorEnv` whose `render()` gives
-the N sub-env frames (e.g. `SyncVectorEnv` of rgb_array envs): one request per step for all N.
+the N sub-env frames (e.g. `SyncVectorEnv` of rgb_array envs): one request per step for all N,
+each sub-env's episodes with their own noise level.
 """
 
 from __future__ import annotations
