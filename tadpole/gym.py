@@ -163,11 +163,10 @@ class _Settings:
         self, frames: np.ndarray, seeds: list[int], timestep_seeds: list[int]
     ) -> RewardResult:
         """One request for a (N, H, W, 3) batch; `timestep_seeds` are sent in episode mode."""
-        if self.noise_level == "episode":
-            return self.client.score(
-                frames, self.prompt, seeds, timestep_seeds=timestep_seeds, **self.score_options
-            )
-        return self.client.score(frames, self.prompt, seeds, **self.score_options)
+        t_seeds = timestep_seeds if self.noise_level == "episode" else None
+        return self.client.score(
+            frames, self.prompt, seeds, timestep_seeds=t_seeds, **self.score_options
+        )
 
     def reward(self, gt: np.ndarray | float, text: np.ndarray | float) -> Any:
         """The reward the agent sees."""

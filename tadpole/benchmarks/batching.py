@@ -80,9 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = p.parse_args(argv)
     one = a.server_threads == "one"
-    common = (a.clients, a.latency_ms, a.seconds, a.size, a.max_delay_ms, one, a.settle_ms)
-    unbatched = measure(1, *common)
-    batched = measure(a.max_batch, *common)
+    rest = (a.seconds, a.size, a.max_delay_ms, one, a.settle_ms)
+    unbatched = measure(1, a.clients, a.latency_ms, *rest)
+    batched = measure(a.max_batch, a.clients, a.latency_ms, *rest)
     settle = "default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
     print(
         f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
@@ -92,9 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
     print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
     print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")
-    ceiling = measure(
-        a.max_batch, a.clients, 0.0, a.seconds, a.size, a.max_delay_ms, one, a.settle_ms
-    )
+    ceiling = measure(a.max_batch, a.clients, 0.0, *rest)
     print(f"  call ceiling (same load, 0 ms model): {ceiling:8.1f} frames/s; the gain can't pass")
     print(f"  ceiling / unbatched = {ceiling / unbatched:.1f}x on this machine")
     return 0

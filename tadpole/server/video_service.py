@@ -454,9 +454,9 @@ class VideoCore:
 _IDLE, _CLOSED, _GONE, _STOPPING = object(), object(), object(), object()
 _STOP_POLL_S = 0.2
 _CANCEL_GRACE_S = 0.5
-"""How long a stream that ended without an end message waits to learn whether the client
-cancelled: grpcio can end the request iterator of a cancelled call before it marks the call
-cancelled, so a cancel would read as a half-close (INVALID_ARGUMENT) without this wait."""
+"""How long an ended request stream waits to learn whether the client cancelled: grpcio can
+end the request iterator of a cancelled call before it marks the call cancelled, so a cancel
+would read as a half-close (INVALID_ARGUMENT) without this wait."""
 
 SCORE_VIDEO_METHOD = "/tadpole.v1.VideoRewardService/ScoreVideo"
 """Its servicer handles unparseable messages itself (`tadpole.server.transport`)."""
@@ -466,11 +466,16 @@ class _Inbox:
     """Reads a request stream on its own thread, so the handler can wait with a timeout.
 
     The queue is small: a client that sends faster than frames are scored is held back by
-    gRPC flow control, not buffered without bound.
+    gRPC flow control, not buffered without bound. The stream's end is _CLOSED (the client
+    half-closed) or _GONE (it cancelled or the stream broke); `context` tells them apart.
     """
 
-    def __init__(self, requests: Iterator, size: int = 4):
+    def __init__(self, requests: Iterator, context: grpc.ServicerContext, size: int = 4):
         self._queue: queue.Queue = queue.Queue(maxsize=size)
+        self._context = context
+        self._terminated = threading.Event()
+        if not context.add_callback(self._terminated.set):
+            self._terminated.set()  # the call already ended
         self._stopped = threading.Event()
         self._thread = threading.Thread(
             target=self._read, args=(requests,), name="tadpole-video-inbox", daemon=True
@@ -491,7 +496,9 @@ class _Inbox:
                 self._put(message)
                 if self._stopped.is_set():
                     return
-            self._put(_CLOSED)  # the client half-closed
+            # a half-close, unless the call turns out to be cancelled
+            cancelled = self._terminated.wait(_CANCEL_GRACE_S) or not self._context.is_active()
+            self._put(_GONE if cancelled else _CLOSED)
         except Exception:  # grpc.RpcError when the client cancels or the stream breaks
             self._put(_GONE)
 
@@ -619,15 +626,8 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
     ):
         idle_s = core.config.video_idle_timeout_s
         start_s = core.config.video_start_timeout_s
-        inbox = _Inbox(request_iterator)
+        inbox = _Inbox(request_iterator, context)
         session: VideoSession | None = None
-        terminated = threading.Event()
-        if not context.add_callback(terminated.set):
-            terminated.set()  # the call already ended
-
-        def client_gone() -> bool:
-            """After the request stream ended: did the client cancel rather than half-close?"""
-            return terminated.wait(_CANCEL_GRACE_S) or not context.is_active()
 
         def next_message(timeout: float):
             message = inbox.get(timeout, core.closing)
@@ -643,7 +643,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 context.abort(
                     grpc.StatusCode.DEADLINE_EXCEEDED, f"no start message in {start_s:g} s"
                 )
-            if first is _GONE or (first is _CLOSED and client_gone()):
+            if first is _GONE:
                 return
             if first is _CLOSED:
                 context.abort(
@@ -657,7 +657,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
             yield video_pb2.VideoResponse(started=_started(session.params))
             while True:
                 message = next_message(idle_s)
-                if message is _GONE or (message is _CLOSED and client_gone()):
+                if message is _GONE:
                     return  # the client went away; finally frees the session
                 if message is _IDLE or message is _CLOSED:
                     why = (
