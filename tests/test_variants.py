@@ -292,3 +292,39 @@ def test_server_default_variant_is_reported_and_applied(serve, frames):
         _grpc(contrastive_server, frames[:1])
     ok = _grpc(contrastive_server, frames[:1], seeds=[3], negative_prompt=NEGATIVE)
     assert len(ok.rec_negative) == 1
+
+
+def test_explicit_zero_weight_in_params_is_honoured_over_grpc_and_http(serve, frames):
+    """params.w_align = 0 gives the rec-only reward symlog(w_rec rec); only unset is default."""
+    server = serve(scorer="mock")
+    http = HttpServer(create_app(lambda: server.core), "127.0.0.1", 0)
+    port = http.start()
+    seeds = list(range(30, 38))
+    direct = MockScorer().score([job(frames, seeds)])[0]
+    rec_only = symlog(200.0 * torch.from_numpy(direct.rec)).numpy()
+    default = direct.reward
+    assert not np.allclose(rec_only, default)
+    try:
+        zero = _grpc(server, frames, seeds=seeds, params=reward_pb2.RewardParams(w_align=0.0))
+        np.testing.assert_allclose(zero.rewards, rec_only, rtol=1e-5, atol=1e-6)
+        unset = _grpc(server, frames, seeds=seeds, params=reward_pb2.RewardParams())
+        np.testing.assert_allclose(unset.rewards, default, rtol=1e-6)
+        older = _grpc(server, frames, seeds=seeds, w_align=0.0)
+        np.testing.assert_allclose(older.rewards, rec_only, rtol=1e-5, atol=1e-6)
+        body = {
+            "prompt": PROMPT,
+            "frames": base64.b64encode(frames.tobytes()).decode(),
+            "shape": list(frames.shape),
+            "seeds": seeds,
+        }
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            zero_http = client.post("/v1/score", json={**body, "params": {"w_align": 0}})
+            assert zero_http.status_code == 200, zero_http.text
+            np.testing.assert_allclose(zero_http.json()["rewards"], rec_only, rtol=1e-5, atol=1e-6)
+            unset_http = client.post("/v1/score", json={**body, "params": {}})
+            np.testing.assert_allclose(unset_http.json()["rewards"], default, rtol=1e-6)
+            both = client.post("/v1/score", json={**body, "w_align": 0, "params": {"w_align": 0}})
+            assert both.status_code == 422
+            assert both.json() == {"detail": "w_align is set both in params and in the older field"}
+    finally:
+        http.stop()

@@ -154,9 +154,15 @@ def merge_reward_values(own: dict[str, Any], params: dict[str, Any] | None) -> d
     if params is None:
         return own
     for name, value in params.items():
-        if value not in (None, 0) and own[name] not in (None, 0):
+        if not _unset(name, value) and not _unset(name, own[name]):
             raise InvalidRequest(f"{name} is set both in params and in the older field")
-    return {name: own[name] if params[name] in (None, 0) else params[name] for name in own}
+    return {name: own[name] if _unset(name, params[name]) else params[name] for name in own}
+
+
+def _unset(name: str, value: Any) -> bool:
+    """Whether a plain reward value means "the default": None for the optional fields (an
+    explicit 0.0 weight is a value), 0 only for noise_samples, which proto3 cannot leave unset."""
+    return value is None or (name == "noise_samples" and value == 0)
 
 
 def _plain_reward_values(m: Any) -> dict[str, Any]:
