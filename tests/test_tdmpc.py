@@ -170,6 +170,24 @@ def test_per_sampling_frequency_follows_priority_alpha_and_weights_are_right():
     assert freq[4] < 0.005  # priority ~0 (eps only): almost never
 
 
+def test_per_alpha_zero_samples_only_valid_starts_uniformly():
+    """alpha = 0 is uniform replay over the starts with H steps after them (0 ** 0 is not a
+    probability for the starts that have none)."""
+    cfg = dataclasses.replace(TINY, per_alpha=0.0, per_beta=0.4)
+    replay = ReplayBuffer(cfg, OBS, ACT, seed=4)
+    rng = np.random.default_rng(2)
+    for e, steps in enumerate([9, 6, 12]):  # valid starts for H = 5: 5 + 2 + 8 of 27 slots
+        replay.add_episode(*_episode(rng, steps, tag=e))
+    replay.update_priorities(torch.arange(3), torch.tensor([5.0, 0.0, 9.0]))
+    probs = replay.probabilities(5)
+    valid = probs > 0
+    assert int(valid.sum()) == 15
+    torch.testing.assert_close(probs[valid], torch.full((15,), 1 / 15))
+    _, _, _, _, idxs, weights = replay.sample(4000, 5)
+    assert bool(valid[idxs].all())
+    torch.testing.assert_close(weights, torch.ones_like(weights))
+
+
 def test_new_episodes_get_the_largest_priority():
     replay = _filled(episodes=1, steps=10)
     replay.update_priorities(torch.tensor([0, 1]), torch.tensor([3.0, 0.5]))

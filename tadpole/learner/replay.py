@@ -214,9 +214,10 @@ class ReplayBuffer:
         valid = self._remaining >= horizon
         if not bool(valid.any()):
             return None
-        probs = torch.where(valid, self._priority, 0.0) ** self.cfg.per_alpha
+        # the mask after the exponent: with alpha = 0, 0 ** 0 = 1 would make invalid starts likely
+        probs = torch.where(valid, self._priority**self.cfg.per_alpha, 0.0)
         total = probs.sum()
-        if not bool(total > 0):  # alpha = 0 with zero priorities, or all zero: uniform
+        if not bool(total > 0):  # every valid priority zero (alpha > 0): uniform
             probs = valid.to(torch.float32)
             total = probs.sum()
         return probs / total
