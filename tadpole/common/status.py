@@ -7,14 +7,20 @@ a full queue RESOURCE_EXHAUSTED / 429, bad input INVALID_ARGUMENT / 422 with its
 reason, and anything unexpected INTERNAL / 500 naming only the exception's type (the traceback
 goes to the log, never to the client).
 
-    exception                                gRPC                 HTTP  detail
-    InvalidRequest, WireError                INVALID_ARGUMENT     422   its message
-    QueueFull, SessionLimit                  RESOURCE_EXHAUSTED   429   its message; retry ...
-    DeadlineExpired, TimeoutError            DEADLINE_EXCEEDED    504   deadline passed before ...
-    CancelledError                           CANCELLED            499   cancelled
-    BatcherClosed                            UNAVAILABLE          503   the server is shutting down
-    NotReady                                 UNAVAILABLE          503   its message; retry
-    anything else                            INTERNAL             500   <what> failed: <type>
+    exception                             gRPC                HTTP  detail
+    InvalidRequest, WireError             INVALID_ARGUMENT    422   its message
+    Unauthenticated                       UNAUTHENTICATED     401   its message
+    QueueFull, SessionLimit, Overloaded   RESOURCE_EXHAUSTED  429   its message; retry with backoff
+    Expired                               DEADLINE_EXCEEDED   504   its message
+    DeadlineExpired, TimeoutError         DEADLINE_EXCEEDED   504   deadline passed before ...
+    CancelledError                        CANCELLED           499   cancelled
+    BatcherClosed, ShuttingDown           UNAVAILABLE         503   the server is shutting down
+    NotReady                              UNAVAILABLE         503   its message; retry
+    anything else                         INTERNAL            500   <what> failed: <type>
+
+`Status.http` and `Status.headers` are the HTTP side (the status code, and Retry-After or
+WWW-Authenticate where they belong); `Status.grpc_code` and `abort` the gRPC side. Details
+are one line of at most `MAX_DETAIL_CHARS`, on both protocols.
 """
 
 from __future__ import annotations
@@ -47,6 +53,32 @@ class NotReady(RuntimeError):
     """The model is still loading (or failed to): retry later."""
 
 
+class Overloaded(RuntimeError):
+    """A bound on calls, streams or bytes in flight is reached: refused at once."""
+
+
+class Unauthenticated(PermissionError):
+    """A missing, malformed or wrong token; the message says which."""
+
+
+class ShuttingDown(RuntimeError):
+    """The server is stopping: no new work."""
+
+
+class Expired(TimeoutError):
+    """A wait ran out; the message says which (e.g. a stream's idle limit)."""
+
+
+MAX_DETAIL_CHARS = 300
+"""Longest status detail sent, on both protocols."""
+
+
+def one_line(text: object, limit: int = MAX_DETAIL_CHARS) -> str:
+    """`text` on one line, cut to `limit` characters (ending in "...")."""
+    s = " ".join(str(text).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
 @dataclass(frozen=True)
 class Status:
     """One failure as both protocols answer it."""
@@ -63,36 +95,51 @@ class Status:
         """Whether an HTTP answer should carry Retry-After (the server is only busy)."""
         return self.code == "RESOURCE_EXHAUSTED"
 
+    @property
+    def headers(self) -> dict[str, str]:
+        """The HTTP headers this answer carries (Retry-After, WWW-Authenticate), maybe none."""
+        if self.retry_after:
+            return {"Retry-After": "1"}
+        if self.http == 401:
+            missing = self.detail.startswith("missing token")
+            return {"WWW-Authenticate": "Bearer" if missing else 'Bearer error="invalid_token"'}
+        return {}
 
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
+    @property
+    def grpc_code(self) -> Any:
+        """The grpc.StatusCode (grpc is imported only here, so HTTP-only users need not)."""
+        import grpc
+
+        return grpc.StatusCode[self.code]
 
 
 def status_for(error: BaseException, what: str = "scoring") -> Status:
     """The status of a failure (module table); `what` names the work in the generic details."""
     if isinstance(error, InvalidRequest | WireError):
-        return Status("INVALID_ARGUMENT", 422, _one_line(str(error)))
-    if isinstance(error, QueueFull | SessionLimit):
-        return Status("RESOURCE_EXHAUSTED", 429, _one_line(f"{error}; retry with backoff"))
+        return Status("INVALID_ARGUMENT", 422, one_line(error))
+    if isinstance(error, Unauthenticated):
+        return Status("UNAUTHENTICATED", 401, one_line(error))
+    if isinstance(error, QueueFull | SessionLimit | Overloaded):
+        return Status("RESOURCE_EXHAUSTED", 429, one_line(f"{error}; retry with backoff"))
+    if isinstance(error, Expired):
+        return Status("DEADLINE_EXCEEDED", 504, one_line(error))
     if isinstance(error, DeadlineExpired | TimeoutError):  # futures.TimeoutError is TimeoutError
         return Status("DEADLINE_EXCEEDED", 504, f"deadline passed before {what}")
     if isinstance(error, futures.CancelledError):
         return Status("CANCELLED", 499, "cancelled")
-    if isinstance(error, BatcherClosed):
+    if isinstance(error, BatcherClosed | ShuttingDown):
         return Status("UNAVAILABLE", 503, "the server is shutting down")
     if isinstance(error, NotReady):
-        return Status("UNAVAILABLE", 503, _one_line(f"{error}; retry"))
+        return Status("UNAVAILABLE", 503, one_line(f"{error}; retry"))
     return Status("INTERNAL", 500, f"{what} failed: {type(error).__name__}")
 
 
 def abort(context: Any, error: BaseException, what: str = "scoring") -> NoReturn:
     """End a gRPC call with the error's status (logging the traceback if it is INTERNAL)."""
-    import grpc
-
     status = status_for(error, what)
     if status.code == "INTERNAL":
         log.error("%s failed", what, exc_info=error)
-    context.abort(grpc.StatusCode[status.code], status.detail)
+    context.abort(status.grpc_code, status.detail)
     raise AssertionError("context.abort returned")  # grpc raises; a fake context may not
 
 
