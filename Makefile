@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help setup run demo test test-all lint format typecheck protos bench clean
+.PHONY: help setup run demo test test-all lint format typecheck protos bench wheel clean
 
 help:
 	@echo "make setup      create .venv and install tadpole with every extra (CPU torch 2.13.0)"
@@ -16,6 +16,7 @@ help:
 	@echo "make lint       ruff check + format check;  make typecheck: mypy"
 	@echo "make protos     regenerate the gRPC stubs from tadpole/protos/*.proto"
 	@echo "make bench      print the CPU benchmark figures"
+	@echo "make wheel      build dist/tadpole_rl-VERSION-py3-none-any.whl (pip install it anywhere)"
 
 $(STAMP): pyproject.toml setup.py
 	test -d $(VENV) || $(PY) -m venv $(VENV)
@@ -55,5 +56,11 @@ protos: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/tadpole bench all
 
+# No venv needed: pip builds the wheel in an isolated environment (setuptools, grpcio-tools
+# for the stubs). WHEEL_FLAGS=--no-build-isolation builds it with the current Python's.
+WHEEL_FLAGS ?=
+wheel:
+	$(PY) -m pip wheel --no-deps $(WHEEL_FLAGS) -w dist .
+
 clean:
-	rm -rf build *.egg-info .pytest_cache .ruff_cache .mypy_cache tadpole/protos/*_pb2*.py tadpole/protos/*_pb2.pyi
+	rm -rf build dist *.egg-info .pytest_cache .ruff_cache .mypy_cache tadpole/protos/*_pb2*.py tadpole/protos/*_pb2.pyi
