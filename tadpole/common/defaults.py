@@ -27,3 +27,6 @@ VIDEO_BASE_MODEL = "stable-diffusion-v1-5/stable-diffusion-v1-5"
 """The default SD 1.5-class base pipeline (Hub id, loaded from the local cache only)."""
 MOTION_ADAPTER = "guoyww/animatediff-motion-adapter-v1-5-2"
 """The default AnimateDiff motion adapter (paper: AnimateDiff v2 on SD 1.5)."""
+
+CLIP_MODEL = "laion/CLIP-ViT-g-14-laion2B-s34B-b88K"
+"""VLM-RM's CLIP (OpenCLIP ViT-g-14 laion2b_s34b_b88k) as transformers loads it (clip scorer)."""

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -214,7 +214,9 @@ class ScorerInfo:
     dtype: str
     device: str
     resolution: int
-    prediction_type: PredictionType
+    prediction_type: PredictionType | Literal["none"]
+    """How the model's output becomes a noise prediction; "none" for scorers without noise
+    (CLIP)."""
     num_train_timesteps: int
 
 

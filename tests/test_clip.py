@@ -1,0 +1,140 @@
+"""The CLIP baseline (VLM-RM's reward): the formula against a plain reference, the tiny random
+CLIP built offline, and the scorer behind the real gRPC and HTTP servers."""
+
+from __future__ import annotations
+
+import base64
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from tadpole.client import RewardClient
+from tadpole.server.clip import ClipScorer, make_tiny_clip, vlmrm_reward
+from tadpole.server.models import ModelNotFoundError
+from tadpole.server.scorer import ScoreJob
+
+
+def reference_vlmrm(x, g, b, alpha):
+    """VLM-RM's formula as the paper writes it, with an explicit projection matrix.
+
+    R = 1 - 1/2 || (alpha P + (1 - alpha) I)(x - g) ||^2, x, g, b normalised, P the orthogonal
+    projection onto span(g - b) = d d^T / (d^T d).
+    """
+    x = np.asarray(x, np.float64)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    g = np.asarray(g, np.float64) / np.linalg.norm(g)
+    b = np.asarray(b, np.float64) / np.linalg.norm(b)
+    d = (g - b)[:, None]  # (D, 1)
+    proj = (d @ d.T) / float((d.T @ d)[0, 0])
+    m = alpha * proj + (1 - alpha) * np.eye(len(g))
+    return np.array([1 - 0.5 * np.sum((m @ (xi - g)) ** 2) for xi in x])
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.25, 0.5, 1.0])
+def test_the_reward_is_vlmrms_formula(alpha):
+    rng = np.random.default_rng(int(alpha * 100))
+    x, g, b = rng.normal(size=(7, 16)), rng.normal(size=16), rng.normal(size=16)
+    got = vlmrm_reward(torch.tensor(x), torch.tensor(g), torch.tensor(b), alpha).numpy()
+    np.testing.assert_allclose(got, reference_vlmrm(x, g, b, alpha), rtol=1e-5, atol=1e-6)
+
+
+def test_alpha_zero_is_cosine_similarity_and_a_goal_equal_to_its_baseline_has_no_line():
+    rng = np.random.default_rng(1)
+    x, g = rng.normal(size=(5, 8)), rng.normal(size=8)
+    xn, gn = x / np.linalg.norm(x, axis=1, keepdims=True), g / np.linalg.norm(g)
+    plain = vlmrm_reward(torch.tensor(x), torch.tensor(g), torch.tensor(-g), 0.0).numpy()
+    np.testing.assert_allclose(plain, xn @ gn, rtol=1e-5)
+    same = vlmrm_reward(torch.tensor(x), torch.tensor(g), torch.tensor(2 * g), 0.5).numpy()
+    np.testing.assert_allclose(same, 1 - 0.5 * 0.25 * ((xn - gn) ** 2).sum(1), rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def tiny_clip(tmp_path_factory) -> str:
+    return str(make_tiny_clip(tmp_path_factory.mktemp("tiny-clip")))
+
+
+@pytest.fixture(scope="module")
+def clip_scorer(tiny_clip) -> ClipScorer:
+    return ClipScorer(tiny_clip, baseline="a cart", alpha=0.5, device="cpu")
+
+
+def test_the_scorer_gives_the_reference_reward_of_its_own_embeddings(clip_scorer, frames):
+    job = ScoreJob(frames, "a pole upright", np.zeros(len(frames), np.uint64))
+    terms = clip_scorer.score([job])[0]
+    x = clip_scorer.embed_images([frames]).numpy()
+    g = clip_scorer.embed_text("a pole upright").numpy()
+    b = clip_scorer.embed_text("a cart").numpy()
+    np.testing.assert_allclose(terms.reward, reference_vlmrm(x, g, b, 0.5), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(terms.align, x @ g, rtol=1e-5, atol=1e-6)
+    assert (terms.rec == 0).all() and (terms.timesteps == 0).all()
+
+
+def test_a_frame_scores_the_same_alone_or_in_any_batch(clip_scorer, frames):
+    seeds = np.zeros(len(frames), np.uint64)
+    together = clip_scorer.score([ScoreJob(frames, "a pole upright", seeds)])[0].reward
+    alone = [
+        clip_scorer.score([ScoreJob(frames[i : i + 1], "a pole upright", seeds[:1])])[0].reward[0]
+        for i in range(len(frames))
+    ]
+    assert np.array_equal(together, np.array(alone, np.float32))
+
+
+def test_a_contrastive_request_uses_its_negative_prompt_as_the_baseline(clip_scorer, frames):
+    seeds = np.zeros(len(frames), np.uint64)
+    job = ScoreJob(
+        frames, "a pole upright", seeds, variant="contrastive", negative_prompt="a fallen pole"
+    )
+    got = clip_scorer.score([job])[0].reward
+    x = clip_scorer.embed_images([frames]).numpy()
+    g, b = (clip_scorer.embed_text(p).numpy() for p in ("a pole upright", "a fallen pole"))
+    np.testing.assert_allclose(got, reference_vlmrm(x, g, b, 0.5), rtol=1e-5, atol=1e-6)
+
+
+def test_frames_of_any_size_are_resized_and_centre_cropped(clip_scorer):
+    wide = np.random.default_rng(3).integers(0, 256, (2, 48, 96, 3), np.uint8)
+    assert clip_scorer.pixels(wide).shape == (2, 3, 32, 32)
+
+
+def test_a_missing_model_is_one_line_saying_how_to_get_it(tmp_path):
+    with pytest.raises(ModelNotFoundError, match="hf download"):
+        ClipScorer("nobody/no-such-clip", device="cpu")
+    with pytest.raises(ModelNotFoundError, match="does not exist"):
+        ClipScorer(str(tmp_path / "absent"), device="cpu")
+
+
+def test_bad_alpha_and_a_too_long_baseline_are_refused(tiny_clip):
+    with pytest.raises(ValueError, match="alpha"):
+        ClipScorer(tiny_clip, alpha=1.5, device="cpu")
+    with pytest.raises(ValueError, match="tokens"):
+        ClipScorer(tiny_clip, baseline="x" * 200, device="cpu")
+
+
+def test_clip_through_grpc_and_http(serve, tiny_clip, clip_scorer, frames):
+    from tadpole.server.http import HttpServer, create_app
+
+    server = serve(
+        scorer="clip", clip_model=tiny_clip, clip_baseline="a cart", clip_alpha=0.5, device="cpu"
+    )
+    want = clip_scorer.score([ScoreJob(frames, "a pole upright", np.zeros(8, np.uint64))])[0]
+    with RewardClient(f"127.0.0.1:{server.port}") as client:
+        info = client.info()
+        assert (info.scorer, info.prediction_type) == ("clip", "none")
+        got = client.score(frames, "a pole upright", seeds=list(range(8)))
+        np.testing.assert_allclose(got.rewards, want.reward, rtol=1e-6)
+        with pytest.raises(grpc.RpcError) as e:
+            client.score(frames, "x" * 400)  # over CLIP's 77 tokens: refused, never cut
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "tokens" in e.value.details()
+    app = create_app(lambda: server.core)
+    with HttpServer(app) as http:
+        body = {
+            "prompt": "a pole upright",
+            "frames": base64.b64encode(frames.tobytes()).decode(),
+            "shape": list(frames.shape),
+        }
+        r = httpx.post(f"http://127.0.0.1:{http.port}/v1/score", json=body, timeout=60)
+        assert r.status_code == 200, r.text
+        np.testing.assert_allclose(r.json()["rewards"], want.reward, rtol=1e-6)
