@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from tadpole.episodes import Episode, encode_episode
+from tadpole.common.episodes import Episode, encode_episode
 from tadpole.learner.episode_log import EpisodeLog
 from tadpole.learner.process import LearnConfig, LearnerServer, apply_overrides
 from tadpole.protos import learner_pb2, learner_pb2_grpc
@@ -394,6 +394,33 @@ def test_evaluation_rounds_every_eval_freq_steps_give_a_success_rate_with_its_co
         ("final", "1", "0", "0.0000"),  # written at shutdown with its real count
     ]
     assert rows[0]["env_steps"] == "40" and [r["round"] for r in rows] == ["1", "2"]
+
+
+def test_eval_success_is_the_last_steps_flag_and_eval_csv_also_gives_any_step(learner):
+    """The authors' rule (train_mw.py): an episode succeeded if its LAST step did. Episodes
+    whose middle and last flags differ tell it from the any-step rule, which is kept beside."""
+    server, stub = learner(train=False, set=SMALL + ["eval_episodes=4"])
+    cases = {  # actor: (middle step's flag, last step's flag)
+        "a": (True, False),  # succeeded mid-way, then lost it: last 0, any 1
+        "b": (False, True),  # last 1, any 1
+        "c": (True, True),  # last 1, any 1
+        "d": (False, False),  # last 0, any 0
+    }
+    for actor, (middle, last) in cases.items():
+        ep = episode("eval-only", int(ord(actor)), eval=True)
+        ep.success[:] = False
+        ep.success[len(ep.success) // 2] = middle
+        ep.success[-1] = last
+        put(stub, ep)
+    server.stop()
+    (row,) = list(csv.DictReader(open(server.learner.run_dir / "eval.csv")))
+    assert (row["episodes"], row["successes"], row["success_rate"]) == ("4", "2", "0.5000")
+    assert (row["successes_any"], row["success_any_rate"]) == ("3", "0.7500")
+    rows = list(csv.DictReader(open(server.learner.run_dir / "metrics.csv")))
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert sorted((float(r["success"]), float(r["success_any"])) for r in evals) == [
+        (0.0, 0.0), (0.0, 1.0), (1.0, 1.0), (1.0, 1.0)
+    ]  # fmt: skip
 
 
 def test_the_learner_needs_its_token_when_it_has_one_and_health_stays_open(learner):

@@ -512,6 +512,15 @@ class _Rate:
         return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-6)
 
 
+def succeeded(success: np.ndarray, rule: str = "last") -> bool:
+    """Whether an episode succeeded: its LAST step's success flag (the authors' rule,
+    train_mw.py: `info['success']` of the final step), or with rule "any" any step's."""
+    flags = np.asarray(success, np.bool_)
+    if not flags.size:
+        return False
+    return bool(flags[-1]) if rule == "last" else bool(flags.any())
+
+
 @dataclass
 class _Round:
     number: int
@@ -520,7 +529,8 @@ class _Round:
     source: str  # "schedule" (every eval_freq env steps) or the actor id that ran it unasked
     requests_left: int = 0
     episodes: int = 0
-    successes: int = 0
+    successes: int = 0  # by the last step's flag (the authors' rule)
+    successes_any: int = 0  # by any step's flag
     gt_return: float = 0.0
     text_return: float = 0.0
 
@@ -535,10 +545,15 @@ class Evaluations:
     runner's final evaluation) form that actor's own round of `eval_episodes`. A round still
     open at shutdown is written with the episodes it has: every row says its episode count.
     Evaluation episodes arriving after their round closed are in metrics.csv only.
+
+    An episode is a success when its LAST step succeeded (the authors' rule): `successes` and
+    `success_rate`, which the plot and the final line report. `successes_any` and
+    `success_any_rate` count an episode with any successful step, for comparison.
     """
 
     FIELDS = ["round", "source", "env_steps", "updates", "episodes", "successes",
-              "success_rate", "gt_return", "text_return", "time"]  # fmt: skip
+              "success_rate", "successes_any", "success_any_rate", "gt_return", "text_return",
+              "time"]  # fmt: skip
 
     def __init__(self, path: Path, eval_freq: int, eval_episodes: int, env_steps: int):
         if eval_freq < 1 or eval_episodes < 1:
@@ -588,7 +603,8 @@ class Evaluations:
             elif r.episodes >= self.eval_episodes:
                 return  # a late one: its round is written
             r.episodes += 1
-            r.successes += int(bool(ep.success.any()))
+            r.successes += int(succeeded(ep.success))
+            r.successes_any += int(succeeded(ep.success, "any"))
             r.gt_return += ep.gt_return
             r.text_return += ep.text_return
             if r.episodes >= self.eval_episodes:
@@ -610,7 +626,9 @@ class Evaluations:
             out.writerow({
                 "round": r.number, "source": r.source, "env_steps": r.env_steps,
                 "updates": r.updates, "episodes": r.episodes, "successes": r.successes,
-                "success_rate": f"{r.successes / n:.4f}", "gt_return": f"{r.gt_return / n:.4f}",
+                "success_rate": f"{r.successes / n:.4f}", "successes_any": r.successes_any,
+                "success_any_rate": f"{r.successes_any / n:.4f}",
+                "gt_return": f"{r.gt_return / n:.4f}",
                 "text_return": f"{r.text_return / n:.4f}", "time": f"{time.time():.3f}",
             })  # fmt: skip
 
@@ -629,7 +647,7 @@ class _MetricsWriter:
 
     FIELDS = [
         "time", "kind", "actor_id", "episode", "env_steps", "updates", "steps",
-        "text_return", "gt_return", "success", "env_steps_per_s", "updates_per_s",
+        "text_return", "gt_return", "success", "success_any", "env_steps_per_s", "updates_per_s",
         "consistency_loss", "reward_loss", "value_loss", "pi_loss", "total_loss",
     ]  # fmt: skip
 
@@ -660,7 +678,8 @@ class _MetricsWriter:
             "steps": ep.steps,
             "text_return": ep.text_return,
             "gt_return": ep.gt_return,
-            "success": float(ep.success.any()),
+            "success": float(succeeded(ep.success)),
+            "success_any": float(succeeded(ep.success, "any")),
             **status,
         }
         with self._lock:
