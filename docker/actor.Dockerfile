@@ -3,8 +3,12 @@
 # The image holds the installed wheel and its `sim` extra, not the source tree. pip fetches
 # from PyPI; for an offline or air-gapped build, serve a wheelhouse (`pip wheel -w DIR ...`)
 # and pass `--build-arg WHEELS=URL-or-dir-of-it`: then pip installs from it alone (--no-index).
-FROM python:3.11-slim AS base
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PYTHONUNBUFFERED=1
+#
+# Every image starts from the same Python (3.11.13): Ray refuses a cluster whose nodes run
+# different Python versions, down to the patch.
+FROM python:3.11.13-slim-bookworm AS base
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore \
+    PYTHONUNBUFFERED=1
 
 # The project's wheel, built from the source tree in a throw-away stage.
 FROM base AS wheel
@@ -20,9 +24,13 @@ RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
         libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=wheel /dist /dist
-# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml)
+# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml).
+# With `ray`, the image gets exactly Ray $RAY with its dashboard and job server
+# (ray[default]): a RayCluster's rayVersion and every node must name the same release.
 ARG EXTRAS=sim
-RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" \
+ARG RAY=2.61.0
+RUN case ",$EXTRAS," in *,ray,*) ray="ray[default]==$RAY" ;; *) ray="" ;; esac \
+    && pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" $ray \
     && rm -rf /dist \
     && python -c 'import tadpole.actor.process, mujoco, dm_control' && tadpole actor --help >/dev/null
 WORKDIR /work

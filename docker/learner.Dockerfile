@@ -5,13 +5,13 @@
 # The image holds the installed wheel, not the source tree. pip fetches from PyPI; for an
 # offline or air-gapped build, serve a wheelhouse (`pip wheel -w DIR ...`) and pass
 # `--build-arg WHEELS=URL-or-dir-of-it`: then pip installs from it alone (--no-index).
-FROM nvidia/cuda:12.8.1-cudnn-runtime-ubuntu24.04 AS base
-ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    PYTHONUNBUFFERED=1
-RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends python3 python3-venv \
-    && rm -rf /var/lib/apt/lists/* \
-    && python3 -m venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH
+#
+# Every image starts from the same Python (3.11.13): Ray refuses a cluster whose nodes run
+# different Python versions, down to the patch. torch's CUDA wheels bring their own CUDA and
+# cuDNN; the GPU node gives the driver (NVIDIA container toolkit or Kubernetes device plugin).
+FROM python:3.11.13-slim-bookworm AS base
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore \
+    PYTHONUNBUFFERED=1 NVIDIA_DRIVER_CAPABILITIES=compute,utility
 ARG WHEELS=
 # torch first, in its own layer: its CUDA wheels are the big layer and change least
 RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "torch==2.13.0"
@@ -26,9 +26,13 @@ RUN pip wheel -q --no-deps ${WHEELS:+--no-index --find-links $WHEELS} -w /dist /
 FROM base
 ARG WHEELS=
 COPY --from=wheel /dist /dist
-# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml)
+# EXTRAS: the extras installed; add `ray` for a Ray cluster (deploy/kubernetes/raycluster.yaml).
+# With `ray`, the image gets exactly Ray $RAY with its dashboard and job server
+# (ray[default]): a RayCluster's rayVersion and every node must name the same release.
 ARG EXTRAS=learn
-RUN pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" \
+ARG RAY=2.61.0
+RUN case ",$EXTRAS," in *,ray,*) ray="ray[default]==$RAY" ;; *) ray="" ;; esac \
+    && pip install -q ${WHEELS:+--no-index --find-links $WHEELS} "$(echo /dist/*.whl)[$EXTRAS]" $ray \
     && rm -rf /dist \
     && python -c 'import tadpole.learner.process' && tadpole learn --help >/dev/null
 WORKDIR /work

@@ -4,9 +4,9 @@
 # On a Debian bookworm machine as root (no registry needed, no GPU), this:
 #   1. installs the engine (Debian's docker.io, containerd, runc) and debootstrap if missing;
 #   2. starts its own dockerd (own socket, data root and exec root; no iptables, no bridge);
-#   3. makes the base images locally: a debootstrap'd bookworm tagged with the name of every
-#      FROM image in docker/*.Dockerfile (the CUDA image's CPU stand-in), and a python:3.11-slim
-#      stand-in on top of it;
+#   3. makes the base images locally: a debootstrap'd bookworm, and on top of it a stand-in
+#      for the python:3.11.*-slim-bookworm image every docker/*.Dockerfile starts from (any
+#      other FROM image is tagged as the bare bookworm);
 #   4. builds a wheelhouse on the host once (cached in $TADPOLE_SMOKE_CACHE) and serves it on
 #      loopback: the builds install from it alone (--no-index), as an air-gapped cluster would;
 #   5. builds docker/{server,learner,actor}.Dockerfile with docker compose, checks what each
