@@ -153,7 +153,15 @@ class ServeConfig:
         default=30.0, metadata={"help": "HTTP: answer 408 to a body not fully read by then"}
     )
     http_max_connections: int = field(
-        default=512, metadata={"help": "HTTP: open connections; more are closed on accept"}
+        default=512,
+        metadata={
+            "help": "HTTP: open connections; past it a new one closes the one waiting longest "
+            "for a request head (else itself)"
+        },
+    )
+    http_max_inflight: int = field(
+        default=64,
+        metadata={"help": "HTTP: scoring requests in progress; more are refused at once (429)"},
     )
     insecure_no_token: bool = field(
         default=False,
