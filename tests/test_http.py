@@ -534,9 +534,9 @@ def test_accept_failures_are_logged_as_one_rate_limited_line(monkeypatch, caplog
     seconds."""
     import asyncio
 
-    from tadpole.server import http as http_module
+    from tadpole.server.http import guard, server as http_module
 
-    monkeypatch.setattr(http_module, "_LOOP_LOG", http_module._RateLimitedLog(every_s=3600))
+    monkeypatch.setattr(http_module, "_LOOP_LOG", guard.RateLimitedLog(every_s=3600))
     loop = asyncio.new_event_loop()
     try:
         context = {

@@ -1,0 +1,315 @@
+"""The HTTP connection guard: every bound a server facing hostile clients needs, in one place.
+
+Kept apart, so that no kind of client shuts out another:
+
+- **Connections** (`guarded_protocol`): a request head must be in within the header timeout,
+  a body within the body timeout (+ 5 s), and a head is at most `MAX_HEAD_BYTES` (431).
+  At `max_connections`, a new connection evicts the one that has waited longest for a request
+  head (a slowloris socket, or an idle keep-alive one) instead of being refused, so sockets
+  that never send a request cannot deny the clients that do.
+- **Request bytes** (`BodyBudget`, `read_body`): a body holds bytes of the shared budget
+  (`Admission`, both protocols) only as they arrive, never as declared, and at most the
+  message limit per connection (413 past it). A client that declares 64 MiB and trickles a
+  byte holds one byte, until the body timeout answers 408.
+- **Scoring in progress** (`HttpAdmission`): the HTTP requests that hold a body and wait for
+  the batcher are bounded (`--http-max-inflight`); past it a request is refused 429 at once,
+  before its body is read, by `ScoreGate` (an ASGI layer in front of the app: no routing, no
+  validation, so the refusal costs well under a millisecond). A slot is taken only once the
+  body is in, so slow bodies do not hold it.
+
+Refusals of the core's kind (429, 499, 503, 504) come from `tadpole.common.status.status_for`;
+log lines about refusals are rate limited (`RateLimitedLog`), never tracebacks.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections.abc import Awaitable, Callable, MutableMapping
+from typing import Any
+
+from starlette.requests import Request
+
+from tadpole.common.status import Overloaded
+from tadpole.common.transport import Admission, Slots
+from tadpole.server.http.codec import Reject, rejected
+
+log = logging.getLogger("tadpole.server.http")
+
+MAX_HEAD_BYTES = 16 * 1024
+"""Largest request head (request line and headers) accepted; larger ones get 431."""
+
+Scope = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[MutableMapping[str, Any]]]
+Send = Callable[[MutableMapping[str, Any]], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+
+class RateLimitedLog:
+    """Logs one line per `every_s` at most, counting what it held back (no tracebacks)."""
+
+    def __init__(self, every_s: float = 10.0):
+        self.every_s = every_s
+        self._last = -float("inf")
+        self._held = 0
+
+    def __call__(self, message: str, *args: object) -> None:
+        now = time.monotonic()
+        if now - self._last < self.every_s:
+            self._held += 1
+            return
+        held, self._held, self._last = self._held, 0, now
+        suffix = f" ({held} more like it not logged)" if held else ""
+        log.warning(message + suffix, *args)
+
+
+# --- scoring in progress -------------------------------------------------------------------
+
+
+class HttpAdmission:
+    """HTTP scoring requests in progress (body in, waiting for the batcher), bounded (`Slots`).
+
+    `limit()` is read once, at the first request (the loaded core's `http_max_inflight`).
+    """
+
+    def __init__(self, limit: Callable[[], int]):
+        self._limit = limit
+        self._slots: Slots | None = None
+
+    @property
+    def slots(self) -> Slots:
+        if self._slots is None:
+            self._slots = Slots("HTTP scoring requests", self._limit())
+        return self._slots
+
+    def full(self) -> bool:
+        return self.slots.in_use >= self.slots.limit
+
+    def take(self) -> None:
+        """Take a slot, or raise `Reject` (429, Retry-After) when all are taken."""
+        refused = self.slots.try_take()
+        if refused is not None:
+            raise rejected(Overloaded(refused))
+
+    def refuse(self) -> Reject:
+        """The answer to a request that finds every slot taken (counted as refused)."""
+        slots = self.slots
+        slots.refused += 1
+        return rejected(
+            Overloaded(f"{slots.in_use} {slots.what} are in progress; the limit is {slots.limit}")
+        )
+
+    def release(self) -> None:
+        self.slots.release()
+
+
+class ScoreGate:
+    """An ASGI layer in front of the app: a score request that arrives while every HTTP scoring
+    slot is taken is answered 429 (with Retry-After) at once, before its body is read and
+    without routing; `on_refused(status)` counts it. Everything else passes through."""
+
+    def __init__(
+        self,
+        app: ASGIApp,
+        admission: HttpAdmission,
+        on_refused: Callable[[int], None],
+        score_path: str = "/v1/score",
+    ):
+        self.app = app
+        self.admission = admission
+        self.on_refused = on_refused
+        self.score_path = score_path
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        admission = self.admission
+        if not (
+            scope["type"] == "http"
+            and scope["path"] == self.score_path
+            and scope["method"] == "POST"
+            and admission.full()
+        ):
+            await self.app(scope, receive, send)
+            return
+        reject = admission.refuse()
+        body = json.dumps({"detail": reject.detail}).encode()
+        headers = [(k.lower().encode(), v.encode()) for k, v in (reject.headers or {}).items()]
+        headers += [
+            (b"content-type", b"application/json"),
+            (b"content-length", b"%d" % len(body)),
+            (b"connection", b"close"),
+        ]
+        await send({"type": "http.response.start", "status": reject.status, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+        self.on_refused(reject.status)
+
+
+# --- request bytes -------------------------------------------------------------------------
+
+
+class BodyBudget:
+    """The request bytes one body holds in the server's `Admission` budget, taken as they
+    arrive (never as declared) and released once."""
+
+    def __init__(self, admission: Admission):
+        self.admission = admission
+        self.held = 0
+
+    def take(self, n: int) -> None:
+        refused = self.admission.try_bytes(n)
+        if refused is not None:
+            raise rejected(Overloaded(refused))
+        self.held += n
+
+    def release(self) -> None:
+        self.admission.release_bytes(self.held)
+        self.held = 0
+
+
+async def read_body(request: Request, limit: int, budget: BodyBudget, timeout_s: float) -> bytes:
+    """The whole body, or `Reject`: 413 as soon as it is known to exceed `limit` bytes (the cap
+    per connection), 429 when the server holds too many request bytes already, 408 if not in
+    within `timeout_s`. Bytes are counted into `budget` chunk by chunk, as they arrive."""
+    header = request.headers.get("content-length")
+    declared = int(header) if header is not None and header.isdigit() else None
+    if declared is not None and declared > limit:
+        raise Reject(413, f"body of {declared} bytes exceeds the {limit}-byte limit")
+
+    async def read() -> bytes:
+        chunks, size = [], 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise Reject(413, f"body exceeds the {limit}-byte limit")
+            budget.take(len(chunk))
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+    try:
+        return await asyncio.wait_for(read(), timeout_s)
+    except TimeoutError:
+        raise Reject(408, f"the body was not received within {timeout_s:g} s") from None
+
+
+# --- connections ---------------------------------------------------------------------------
+
+
+def guarded_protocol(
+    header_timeout_s: float, body_timeout_s: float, max_connections: int
+) -> type[asyncio.Protocol]:
+    """uvicorn's h11 protocol with the connection bounds of the module docstring.
+
+    - A connection must send a complete request head within `header_timeout_s` of opening,
+      or of its previous response (keep-alive), else it is closed.
+    - A body still arriving `body_timeout_s` + 5 s after its head closes the connection (the
+      score route answers 408 at `body_timeout_s` already; this covers every route).
+    - Past `max_connections` open connections, a new one evicts the connection that has been
+      waiting for a request head the longest; when none is waiting (every one is in a
+      request), the new one is closed as soon as it is accepted.
+    Refusals are logged at most once per 10 s, as one line.
+    """
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    refused_log = RateLimitedLog()
+    evicted_log = RateLimitedLog()
+    timeout_log = RateLimitedLog()
+    waiting: dict[Any, None] = {}  # connections waiting for a head, oldest first
+
+    class GuardedH11Protocol(H11Protocol):
+        _timer: asyncio.TimerHandle | None = None
+        _timer_state: object = None
+
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self.conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            if len(self.connections) > max_connections:
+                victim = next(iter(waiting), None)
+                if victim is None:
+                    refused_log(
+                        "HTTP: %d connections are in requests; closing new ones", max_connections
+                    )
+                    transport.abort()
+                    return
+                evicted_log(
+                    "HTTP: %d connections are open; closing the ones waiting longest "
+                    "for a request head",
+                    max_connections,
+                )
+                victim._evict()
+            self._watch()
+
+        def data_received(self, data: bytes) -> None:
+            if self.conn.their_state is h11.IDLE and self._head_too_large(data):
+                return
+            super().data_received(data)
+            self._watch()
+
+        def _head_too_large(self, data: bytes) -> bool:
+            """Answer 431 and close when the head being received passes MAX_HEAD_BYTES."""
+            buffered = self.conn.trailing_data[0]
+            if len(buffered) + len(data) <= MAX_HEAD_BYTES:
+                return False
+            if b"\r\n\r\n" in (buffered + data)[: MAX_HEAD_BYTES + 4]:
+                return False  # the head is complete and within bounds; body bytes follow
+            body = b'{"detail":"the request head exceeds %d bytes"}' % MAX_HEAD_BYTES
+            self.transport.write(
+                b"HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: "
+                b"application/json\r\ncontent-length: %d\r\nconnection: close\r\n\r\n%s"
+                % (len(body), body)
+            )
+            self._cancel()
+            self.transport.close()
+            return True
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._watch()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel()
+            super().connection_lost(exc)
+
+        def _evict(self) -> None:
+            self._cancel()
+            self.connections.discard(self)  # uvicorn discards again when the loss arrives
+            self.transport.abort()
+
+        def _cancel(self) -> None:
+            waiting.pop(self, None)
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
+                self._timer_state = None
+
+        def _watch(self) -> None:
+            """(Re)arm the timer for the state the client is in: sending a head, or a body."""
+            state = self.conn.their_state
+            if state is self._timer_state or self.transport.is_closing():
+                return
+            self._cancel()
+            if state is h11.IDLE:
+                waiting[self] = None
+                self._arm(state, header_timeout_s, "request head")
+            elif state is h11.SEND_BODY:
+                self._arm(state, body_timeout_s + 5.0, "request body")
+
+        def _arm(self, state: object, seconds: float, what: str) -> None:
+            self._timer_state = state
+            self._timer = self.loop.call_later(seconds, self._expire, state, seconds, what)
+
+        def _expire(self, state: object, seconds: float, what: str) -> None:
+            self._timer = None
+            self._timer_state = None
+            waiting.pop(self, None)
+            if self.conn.their_state is not state or self.transport.is_closing():
+                self._watch()
+                return
+            timeout_log("HTTP: closed a connection whose %s took over %g s", what, seconds)
+            self.transport.close()
+
+    return GuardedH11Protocol
