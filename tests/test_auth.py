@@ -25,7 +25,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from tadpole.client import AsyncRewardClient, RewardClient
 from tadpole.protos import reward_pb2, reward_pb2_grpc
-from tadpole.server.auth import MALFORMED, MISSING, WRONG, bearer_reason, token_matches
+from tadpole.common.auth import MALFORMED, MISSING, WRONG, bearer_reason, token_matches
 from tadpole.server.http import HttpServer, Metrics, create_app
 from tadpole.server.mock import MockScorer
 from tadpole.server.scorer import ScoreJob

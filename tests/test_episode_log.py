@@ -7,7 +7,7 @@ import zlib
 import numpy as np
 import pytest
 
-from tadpole.episodes import Episode
+from tadpole.common.episodes import Episode
 from tadpole.learner.episode_log import EpisodeLog, LogCorrupt
 
 

@@ -25,11 +25,14 @@ from typing import Annotated, Any
 
 import grpc
 
+from tadpole.common.status import Unauthenticated, abort
+
 TOKEN_ENV = "TADPOLE_TOKEN"
 """The environment variable that `tadpole serve`, `learn` and `score` read a token from."""
 
 ALLOW_NO_TOKEN_ENV = "TADPOLE_ALLOW_NO_TOKEN"
-"""Set to 1 to let `tadpole serve` listen beyond loopback without a token (read once, there)."""
+"""Set to 1 to let `tadpole serve` or `learn` listen beyond loopback without a token (read once,
+at the entry point; `tadpole.common.grpc_server.check_bind` is the policy)."""
 
 AUTH_KEY = "authorization"
 """The gRPC metadata key (lower-case, as gRPC delivers it) and HTTP header of the token."""
@@ -110,7 +113,7 @@ def _refusal(handler: grpc.RpcMethodHandler, reason: str) -> grpc.RpcMethodHandl
     """A handler of `handler`'s kind that aborts with UNAUTHENTICATED (no deserialiser)."""
 
     def refuse(request: Any, context: grpc.ServicerContext) -> Any:
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, reason)
+        abort(context, Unauthenticated(reason))
 
     if handler.request_streaming and handler.response_streaming:
         return grpc.stream_stream_rpc_method_handler(refuse)

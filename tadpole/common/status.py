@@ -16,6 +16,7 @@ goes to the log, never to the client).
     CancelledError                        CANCELLED           499   cancelled
     BatcherClosed, ShuttingDown           UNAVAILABLE         503   the server is shutting down
     NotReady                              UNAVAILABLE         503   its message; retry
+    Unsupported                           FAILED_PRECONDITION 422   its message
     anything else                         INTERNAL            500   <what> failed: <type>
 
 `Status.http` and `Status.headers` are the HTTP side (the status code, and Retry-After or
@@ -51,6 +52,10 @@ class SessionLimit(RuntimeError):
 
 class NotReady(RuntimeError):
     """The model is still loading (or failed to): retry later."""
+
+
+class Unsupported(RuntimeError):
+    """This server's scorer cannot do what was asked (explain with the clip scorer)."""
 
 
 class Overloaded(RuntimeError):
@@ -131,6 +136,8 @@ def status_for(error: BaseException, what: str = "scoring") -> Status:
         return Status("UNAVAILABLE", 503, "the server is shutting down")
     if isinstance(error, NotReady):
         return Status("UNAVAILABLE", 503, one_line(f"{error}; retry"))
+    if isinstance(error, Unsupported):
+        return Status("FAILED_PRECONDITION", 422, one_line(error))
     return Status("INTERNAL", 500, f"{what} failed: {type(error).__name__}")
 
 

@@ -1,7 +1,7 @@
 """The learner's durable episode log: append-only, checksummed, fsynced before acknowledging.
 
 Each record is `MAGIC | u32 length | u32 crc32 | payload`, the payload being one episode's
-msgpack document (`tadpole.episodes.encode_episode`). A record is on disk (flushed and
+msgpack document (`tadpole.common.episodes.encode_episode`). A record is on disk (flushed and
 fsynced) before `append` returns, so an acknowledged episode survives a killed learner.
 On open, the log is scanned; the writer (the learner, the only one) cuts a torn last record
 (a crash mid-write) off, and any other damage is an error rather than silently lost data.

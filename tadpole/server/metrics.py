@@ -15,7 +15,7 @@ prometheus_client, no torch, FastAPI or gRPC import.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from prometheus_client import (
     CollectorRegistry,
@@ -30,6 +30,14 @@ if TYPE_CHECKING:
     from wsgiref.simple_server import WSGIServer
 
     from tadpole.server.service import ScoringCore
+
+
+class RequestMetrics(Protocol):
+    """What the gRPC servicers report to (`Metrics` fits)."""
+
+    def observe_request(self, protocol: str, status: str, seconds: float, frames: int) -> None: ...
+
+    def observe_batch(self, requests: int, units: int, seconds: float) -> None: ...
 
 
 class Metrics:

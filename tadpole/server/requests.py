@@ -21,7 +21,7 @@ import numpy as np
 from tadpole.common.status import InvalidRequest as InvalidRequest
 from tadpole.server.reward import DEFAULT_VARIANT, VARIANTS, W_ALIGN, W_REC, RewardVariant
 from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
-from tadpole.wire import WireError, decode_frames
+from tadpole.common.wire import WireError, decode_frames
 
 MAX_WEIGHT = 1e6
 """Largest accepted w_align / w_rec."""

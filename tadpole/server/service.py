@@ -4,7 +4,9 @@ The servicer decodes and validates (`tadpole.server.requests`), submits to the b
 encodes; bad input gets INVALID_ARGUMENT with a one-line reason, never a traceback. The server
 listens before the model is loaded; `grpc.health.v1` says SERVING only once it is loaded and
 warmed up. Server reflection is on. An optional shared token guards RewardService and TLS
-is optional (`tadpole.server.auth`); health and reflection stay open.
+is optional (`tadpole.common.auth`); health and reflection stay open. The server itself, its
+interceptors, pools, bind policy and stop bound, is `tadpole.common.grpc_server.GrpcServer`,
+as for every gRPC service the project starts.
 """
 
 from __future__ import annotations
@@ -15,21 +17,20 @@ import time
 from collections.abc import Callable
 from concurrent import futures
 from pathlib import Path
-from typing import Protocol
 
 import grpc
 import numpy as np
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
+from tadpole.common.batcher import DynamicBatcher
+from tadpole.common.grpc_server import STOP_BOUND_S, GrpcServer
 from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
-from tadpole.common.status import NotReady, abort, deadline_of, time_left
+from tadpole.common.status import NotReady, Overloaded, abort, deadline_of, time_left
+from tadpole.common.transport import Admission
 from tadpole.protos import reward_pb2, reward_pb2_grpc
-from tadpole.server.auth import TokenInterceptor, server_credentials
-from tadpole.server.batcher import DynamicBatcher
+from tadpole.server.metrics import RequestMetrics
 from tadpole.server.requests import InvalidRequest, parse_score_request, reward_values
 from tadpole.server.scorer import FrameTerms, ScoreJob, Scorer
-from tadpole.server.transport import Admission, SafeParseInterceptor
 from tadpole.server.video_service import (
     SCORE_VIDEO_METHOD,
     VIDEO_SERVICE_NAME,
@@ -40,22 +41,13 @@ from tadpole.server.video_service import (
 
 log = logging.getLogger("tadpole.server")
 
-
-class RequestMetrics(Protocol):
-    """What the servers report to (tadpole.server.metrics.Metrics fits)."""
-
-    def observe_request(self, protocol: str, status: str, seconds: float, frames: int) -> None: ...
-
-    def observe_batch(self, requests: int, units: int, seconds: float) -> None: ...
-
-
 SERVICE_NAME = reward_pb2.DESCRIPTOR.services_by_name["RewardService"].full_name
 
 _SCORING_PROTOCOLS = {"Score": "grpc", "ScoreVideo": "grpc-video", "ScoreClip": "grpc-clip"}
 """The scoring methods, by name, and the `protocol` label their metrics carry."""
 
-STOP_BOUND_S = 2.0
-"""How long `RewardServer.stop` waits past its grace period for grpcio to confirm."""
+QUICK_METHODS = (f"/{SERVICE_NAME}/GetInfo",)
+"""Calls of the reserve pool beside health Check (`tadpole.common.grpc_server`)."""
 
 
 def build_scorer(config: ServeConfig) -> Scorer:
@@ -64,6 +56,17 @@ def build_scorer(config: ServeConfig) -> Scorer:
         from tadpole.server.mock import MockScorer
 
         return MockScorer(latency_s=config.mock_latency_ms / 1000.0)
+    if config.scorer == "clip":
+        from tadpole.server.clip import ClipScorer
+
+        return ClipScorer(
+            config.clip_model,
+            baseline=config.clip_baseline,
+            alpha=config.clip_alpha,
+            device=config.device,
+            dtype=config.dtype,
+            batch_invariant=batch_invariant_setting(config.batch_invariant),
+        )
     from tadpole.server.diffusion import DiffusionScorer
 
     return DiffusionScorer(
@@ -231,14 +234,10 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
     def Score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
         started = time.perf_counter()
         admission, nbytes = self._admission, len(request.frames)
-        refused = admission.try_call()
-        if refused is None:
-            refused = admission.try_bytes(nbytes)
-            if refused is not None:
-                admission.end_call()
+        refused = admission.try_bytes(nbytes)  # its call slot: taken by the server's pools
         if refused is not None:
             self._observe(grpc.StatusCode.RESOURCE_EXHAUSTED, started, 0)
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry with backoff")
+            abort(context, Overloaded(refused))
         try:
             response = self._score(request, context)
         except BaseException:
@@ -246,7 +245,6 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
             raise
         finally:
             admission.release_bytes(nbytes)
-            admission.end_call()
         self._observe(grpc.StatusCode.OK, started, len(response.rewards))
         return response
 
@@ -289,23 +287,10 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
     def GetInfo(self, request: reward_pb2.GetInfoRequest, context: grpc.ServicerContext):
         return self._core(context).info()
 
+    def Explain(self, request: reward_pb2.ExplainRequest, context: grpc.ServicerContext):
+        from tadpole.server.explain import grpc_explain
 
-def _can_bind(host: str, port: int) -> bool:
-    """Whether (host, port) can be bound now, as gRPC binds it (SO_REUSEADDR, TCP)."""
-    import socket
-
-    try:
-        infos = socket.getaddrinfo(host.strip("[]") or None, port, type=socket.SOCK_STREAM)
-    except OSError:
-        return False
-    for family, kind, proto, _, sockaddr in infos:
-        with socket.socket(family, kind, proto) as probe:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                probe.bind(sockaddr)
-            except OSError:
-                return False
-    return True
+        return grpc_explain(self._core(context), request, context, self._admission)
 
 
 class RewardServer:
@@ -327,30 +312,29 @@ class RewardServer:
         self.core: ScoringCore | None = None
         self.load_error: BaseException | None = None
         self._loaded = threading.Event()
-        self.health = health.HealthServicer()
-        self._credentials = server_credentials(config.tls_cert, config.tls_key)
-        opts = [
-            ("grpc.max_receive_message_length", config.max_message_bytes),
-            ("grpc.max_send_message_length", config.max_message_bytes),
-            ("grpc.so_reuseport", 0),
-        ]
         if not 0 <= config.reserve_threads < config.threads:
             raise ValueError(
                 f"reserve_threads must be in [0, threads={config.threads}), "
                 f"got {config.reserve_threads}"
             )
         self.admission = server_admission(config)
-        self._executor = futures.ThreadPoolExecutor(
-            config.threads, thread_name_prefix="tadpole-rpc"
+        self.server = GrpcServer(
+            host=config.host,
+            port=config.port,
+            guarded=(SERVICE_NAME, VIDEO_SERVICE_NAME),
+            work=self.admission.work,
+            quick=max(1, config.reserve_threads),
+            token=config.token,
+            allow_open=config.insecure_no_token,
+            tls_cert=config.tls_cert,
+            tls_key=config.tls_key,
+            max_message_bytes=config.max_message_bytes,
+            quick_methods=QUICK_METHODS,
+            sentinel_streams=(SCORE_VIDEO_METHOD,),
+            on_refused=self._refused,
         )
-        # One call per thread at most: a call past that is refused at once (RESOURCE_EXHAUSTED)
-        # instead of waiting in the executor's queue until its deadline.
-        self.grpc = grpc.server(
-            self._executor,
-            options=opts,
-            interceptors=self._interceptors(),
-            maximum_concurrent_rpcs=config.threads,
-        )
+        self.grpc = self.server.grpc
+        self.health = self.server.health
         reward_pb2_grpc.add_RewardServiceServicer_to_server(
             RewardServicer(lambda: self.core, metrics, self.admission), self.grpc
         )
@@ -358,60 +342,22 @@ class RewardServer:
         add_video_service(
             self.grpc, lambda: self.video_core, admission=self.admission, metrics=metrics
         )
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
-        self._set_health(health_pb2.HealthCheckResponse.NOT_SERVING)
-        self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.NOT_SERVING)
-        try:
-            from grpc_reflection.v1alpha import reflection
-
-            names = (SERVICE_NAME, VIDEO_SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)
-            reflection.enable_server_reflection(names, self.grpc)
-        except ImportError:  # reflection is part of the server extra; optional here
-            pass
+        self.server.set_health(False)
+        self.server.enable_reflection()
         self.port = 0
 
-    def _interceptors(self) -> list[grpc.ServerInterceptor]:
-        """Safe parsing and bounded details on every method; the token check on the scoring
-        services when a token is set (health, reflection: open)."""
-        safe = SafeParseInterceptor(frozenset({SCORE_VIDEO_METHOD}))
-        if self.config.token is None:
-            return [safe]
+    def _refused(self, method: str, code: str) -> None:
+        """A call refused before its servicer ran (token, pools): counted in the metrics."""
+        protocol = _SCORING_PROTOCOLS.get(method.rsplit("/", 1)[-1])
+        if self.metrics is not None and protocol is not None:
+            self.metrics.observe_request(protocol, code, 0.0, 0)
 
-        def rejected(method: str) -> None:
-            protocol = _SCORING_PROTOCOLS.get(method.rsplit("/", 1)[-1])
-            if self.metrics is not None and protocol is not None:
-                self.metrics.observe_request(protocol, "UNAUTHENTICATED", 0.0, 0)
-
-        return [
-            safe,
-            TokenInterceptor(
-                self.config.token, {SERVICE_NAME, VIDEO_SERVICE_NAME}, on_reject=rejected
-            ),
-        ]
-
-    def _set_health(self, status) -> None:
-        self.health.set("", status)
-        self.health.set(SERVICE_NAME, status)
+    def _set_health(self, serving: bool) -> None:
+        self.server.set_health(serving, (SERVICE_NAME,))
 
     def start(self) -> int:
         """Listen, then load the scorer in the background. Returns the bound port."""
-        address = f"{self.config.host}:{self.config.port}"
-        in_use = OSError(
-            f"cannot listen on {address}: port {self.config.port} is in use or the "
-            "address is not this machine's"
-        )
-        if self.config.port and not _can_bind(self.config.host, self.config.port):
-            raise in_use  # checked here first, so grpc's core logs no error lines of its own
-        try:
-            if self._credentials is None:
-                self.port = self.grpc.add_insecure_port(address)
-            else:
-                self.port = self.grpc.add_secure_port(address, self._credentials)
-        except RuntimeError:  # grpcio: "Failed to bind to address ..."
-            self.port = 0
-        if self.port == 0:
-            raise in_use
-        self.grpc.start()
+        self.port = self.server.start()
         threading.Thread(target=self._load, name="tadpole-load", daemon=True).start()
         return self.port
 
@@ -430,8 +376,8 @@ class RewardServer:
                 if c.warmup:
                     video.warmup()
                 self.video_core = video
-                self.health.set(VIDEO_SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
-            self._set_health(health_pb2.HealthCheckResponse.SERVING)
+                self.server.set_health(True, (VIDEO_SERVICE_NAME,))
+            self._set_health(True)
         except BaseException as e:  # reported by wait_ready / the serve command
             self.load_error = e  # printed once, by whoever waits (not logged here too)
             log.debug("loading the scorer failed: %s", e, exc_info=True)
@@ -450,18 +396,16 @@ class RewardServer:
     def stop(self, grace: float | None = 1.0, *, bound_s: float = STOP_BOUND_S) -> bool:
         """Stop serving: NOT_SERVING, let in-flight RPCs finish within `grace`, close the batchers.
 
-        Returns within grace + bound_s whatever clients did: True if grpcio confirmed the stop,
-        False if it did not (grpcio's stop can hang after some broken streams; a process that
-        gets False should exit with os._exit, as `tadpole serve` does).
+        Returns within grace + bound_s whatever clients did (`GrpcServer.stop`): True if
+        grpcio confirmed the stop, False if not (then leave with os._exit, as serve does).
         """
-        self.health.enter_graceful_shutdown()
-        stopped = self.grpc.stop(grace)
-        if self.video_core is not None:
-            self.video_core.close_all()  # fails what streams wait on, so their handlers return
-        clean = stopped.wait((grace or 0.0) + bound_s)
-        if not clean:
-            log.warning("the gRPC server did not confirm its stop within %.1f s", bound_s)
+        deadline = time.monotonic() + (grace or 0.0) + bound_s
+
+        def end_streams() -> None:  # fails what streams wait on, so their handlers return
+            if self.video_core is not None:
+                self.video_core.close_all()
+
+        clean = self.server.stop(grace, bound_s=bound_s, then=end_streams)
         if self.core is not None:
-            self.core.close(timeout=bound_s)
-        self._executor.shutdown(wait=False, cancel_futures=True)
+            self.core.close(timeout=max(0.0, deadline - time.monotonic()))
         return clean

@@ -1,4 +1,6 @@
-"""The gRPC server's transport guards: safe parsing, bounded details, admission.
+"""The gRPC servers' transport guards: safe parsing, bounded details, admission slots.
+
+Every server gets these through the one builder, `tadpole.common.grpc_server`.
 
 - `SafeParseInterceptor` wraps every method's request deserializer so that bytes that do not
   parse become `UNPARSEABLE` instead of an exception inside grpcio. grpcio answers such a
@@ -10,9 +12,9 @@
 - The same interceptor hands every servicer a context whose `abort` and `set_details` cut the
   details to one line of at most `MAX_DETAIL_CHARS` (HTTP cuts at the same length), so an echo
   of client input can never push the trailers past gRPC's metadata limit.
-- `Admission` counts scoring calls and the request bytes they hold, so that overload is
-  refused at once (RESOURCE_EXHAUSTED) instead of waiting in a queue, and a reserve of worker
-  threads always stays free for health checks and GetInfo.
+- `Slots` bounds the calls of one kind in flight; a call past the bound is refused at once
+  (RESOURCE_EXHAUSTED) instead of waiting in a queue. `Admission` is the work slots of a
+  server together with the request bytes its scoring holds on every protocol.
 """
 
 from __future__ import annotations
@@ -23,14 +25,9 @@ from typing import Any
 
 import grpc
 
-MAX_DETAIL_CHARS = 300
-"""Longest status detail sent (the HTTP endpoint cuts its `detail` at the same length)."""
+from tadpole.common.status import MAX_DETAIL_CHARS, InvalidRequest, abort, one_line
 
-
-def one_line(text: object, limit: int = MAX_DETAIL_CHARS) -> str:
-    """`text` on one line, cut to `limit` characters (ending in "...")."""
-    s = " ".join(str(text).split())
-    return s if len(s) <= limit else s[: limit - 3] + "..."
+__all__ = ["MAX_DETAIL_CHARS", "Admission", "SafeParseInterceptor", "Slots", "one_line"]
 
 
 class _Unparseable:
@@ -88,7 +85,7 @@ def _checked_stream(requests: Iterator, context: grpc.ServicerContext) -> Iterat
     """Abort the call at the first unparseable message (for services that do not expect it)."""
     for message in requests:
         if is_unparseable(message):
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, unparseable_reason(message))
+            abort(context, InvalidRequest(unparseable_reason(message)))
         yield message
 
 
@@ -133,44 +130,65 @@ class SafeParseInterceptor(grpc.ServerInterceptor):
 
             def unary(request: Any, context: grpc.ServicerContext) -> Any:
                 if is_unparseable(request):
-                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, unparseable_reason(request))
+                    abort(context, InvalidRequest(unparseable_reason(request)))
                 return behaviour(request, BoundedContext(context))
 
             changes[kind] = unary
         return handler._replace(**changes)  # type: ignore[attr-defined]
 
 
-class Admission:
-    """Scoring calls and request bytes in flight, each bounded; refusals are immediate.
+class Slots:
+    """At most `limit` calls of one kind in flight; `try_take` refuses at once past it."""
 
-    `calls` bounds the gRPC calls that hold a worker thread for scoring (Score, ScoreClip and
-    video streams), so that the server's remaining threads stay free for health and GetInfo.
-    `max_bytes` bounds the request bytes held by scoring on every protocol.
+    def __init__(self, what: str, limit: int):
+        if limit < 1:
+            raise ValueError(f"the limit of {what} must be >= 1, got {limit}")
+        self.what = what
+        self.limit = limit
+        self.in_use = 0
+        self.refused = 0
+        self._lock = threading.Lock()
+
+    def try_take(self) -> str | None:
+        """Take a slot: None if taken, else the one-line reason for refusing."""
+        with self._lock:
+            if self.in_use >= self.limit:
+                self.refused += 1
+                return f"{self.in_use} {self.what} are in progress; the limit is {self.limit}"
+            self.in_use += 1
+            return None
+
+    def release(self) -> None:
+        with self._lock:
+            self.in_use -= 1
+
+
+class Admission:
+    """Work calls and request bytes in flight, each bounded; refusals are immediate.
+
+    `work` bounds the gRPC calls that hold a worker thread for the service's work (Score,
+    ScoreClip and video streams; the builder takes and releases its slots around every such
+    call), so that the server's other pools stay free for health and GetInfo. `max_bytes`
+    bounds the request bytes held by scoring on every protocol.
     """
 
     def __init__(self, max_calls: int, max_bytes: int):
         if max_calls < 1 or max_bytes < 1:
             raise ValueError("max_calls and max_bytes must be >= 1")
-        self.max_calls = max_calls
+        self.work = Slots("scoring calls", max_calls)
         self.max_bytes = max_bytes
-        self.calls = 0
         self.bytes = 0
-        self.refused_calls = 0
         self.refused_bytes = 0
         self._lock = threading.Lock()
 
-    def try_call(self) -> str | None:
-        """Take a call slot: None if taken, else the one-line reason for refusing."""
-        with self._lock:
-            if self.calls >= self.max_calls:
-                self.refused_calls += 1
-                return f"{self.calls} scoring calls are in progress; the limit is {self.max_calls}"
-            self.calls += 1
-            return None
+    @property
+    def calls(self) -> int:
+        """Work calls in flight."""
+        return self.work.in_use
 
-    def end_call(self) -> None:
-        with self._lock:
-            self.calls -= 1
+    @property
+    def max_calls(self) -> int:
+        return self.work.limit
 
     def try_bytes(self, n: int) -> str | None:
         """Reserve `n` request bytes: None if reserved, else the one-line reason for refusing."""
