@@ -59,10 +59,13 @@ from tadpole.server.scorer import (
     FrameTerms,
     ScoreJob,
     ScorerInfo,
+    attach_explanations,
     contrastive_draws,
     draw_batch_noise,
+    explain_draws,
     frame_index,
     posterior_noise,
+    predicted_x0,
     scatter_draws,
     score_grouped,
     split_terms,
@@ -334,6 +337,8 @@ class FrozenDiffusion:
 
     kind = "diffusion"
     """ScorerInfo.kind."""
+    explains = True
+    """Whether `ScoreJob.explain` is served (images: window 1)."""
 
     device: torch.device
     dtype: torch.dtype
@@ -543,7 +548,21 @@ class FrozenDiffusion:
             f = frame_index(index, n)  # (M_neg n,)
             _, rec_neg = align_rec(eps[f], eps_uncond[f], eps_neg)  # (M_neg n,)
             rec_negative = scatter_draws(rec_neg, f, len(eps))
-        return split_terms(jobs, align, rec, t, rec_negative)
+        terms = split_terms(jobs, align, rec, t, rec_negative)
+        idx = explain_draws(jobs).to(self.device)  # (D,) explained draws, one frame each
+        if not len(idx):
+            return terms
+        x, a = x_t.flatten(0, 1)[idx], self.alphas_cumprod[t[idx]]  # (D, C, h, w), (D,)
+        z = torch.cat(
+            [x, predicted_x0(x, eps_cond[idx], a), predicted_x0(x, eps_uncond[idx], a)]
+        )  # (3D, C, h, w): noised, denoised with the prompt, without it
+        return attach_explanations(jobs, terms, *self.decode_latents(z).chunk(3))
+
+    @torch.inference_mode()
+    def decode_latents(self, z: torch.Tensor) -> torch.Tensor:
+        """Scaled latents (B, C, h, w) -> pixels (B, 3, R, R), about [-1, 1]."""
+        z = z / self.scaling_factor
+        return self.vae.decode(z) if self.pixel_latents else self.vae.decode(z).sample
 
 
 class DiffusionScorer(FrozenDiffusion):

@@ -29,9 +29,12 @@ from tadpole.server.scorer import (
     FrameTerms,
     ScoreJob,
     ScorerInfo,
+    attach_explanations,
     contrastive_draws,
     draw_batch_noise,
+    explain_draws,
     frame_index,
+    predicted_x0,
     scatter_draws,
     score_grouped,
     split_terms,
@@ -71,7 +74,14 @@ def frame_latents(frames: np.ndarray) -> torch.Tensor:
 
 
 class MockScorer:
-    """Deterministic fake noise predictions through the real reward math (no model)."""
+    """Deterministic fake noise predictions through the real reward math (no model).
+
+    It explains too (`ScoreJob.explain`), synthetically: its "denoised predictions" are its
+    pooled 8 x 8 fake latents, enlarged, and the explanation says it is synthetic.
+    """
+
+    explains = True
+    """Whether `ScoreJob.explain` is served."""
 
     def __init__(
         self,
@@ -139,7 +149,21 @@ class MockScorer:
             )  # (M_neg n,)
             f = frame_index(idx, z.shape[1])  # (M_neg n,) their frame draws
             rec_negative = scatter_draws(rec_neg, f, len(align))
-        return split_terms(jobs, align, rec, t, rec_negative)
+        terms = split_terms(jobs, align, rec, t, rec_negative)
+        idx = explain_draws(jobs)  # (D,) draws of explained jobs (n = 1: one frame each)
+        if not len(idx):
+            return terms
+        z0, e = z.flatten(0, 1)[idx], eps.flatten(0, 1)[idx]  # (D, 4, 8, 8)
+        a = self.alphas_cumprod[t[idx]]  # (D,)
+        x_t = a.sqrt().reshape(-1, 1, 1, 1) * z0 + (1 - a).sqrt().reshape(-1, 1, 1, 1) * e
+        x0_cond = predicted_x0(x_t, eps_cond.flatten(0, 1)[idx], a)
+        x0_uncond = predicted_x0(x_t, eps_uncond.flatten(0, 1)[idx], a)
+        pixels = self._pixels(torch.cat([x_t, x0_cond, x0_uncond]))  # (3D, 3, 64, 64)
+        return attach_explanations(jobs, terms, *pixels.chunk(3), synthetic=True)
+
+    def _pixels(self, z: torch.Tensor) -> torch.Tensor:
+        """The mock's "decoder": a latent's RGB channels (B, 3, 8, 8), enlarged to 64 x 64."""
+        return F.interpolate(z[:, :3], size=(self.info.resolution,) * 2, mode="nearest")
 
     def _latents(self, job: ScoreJob) -> torch.Tensor:
         if job.latents is not None:

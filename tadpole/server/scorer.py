@@ -70,6 +70,8 @@ class ScoreJob:
     """(W n,) uint64 VAE seeds, one per frame; None: the image plan (needs n = 1)."""
     latents: torch.Tensor | None = None
     """(W n, C, h, w) scaled latents encoded earlier (`Scorer.encode`), instead of frames."""
+    explain: bool = False
+    """Also return each frame's `Explanation` (images, one draw per frame: n = 1, K = 1)."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -96,6 +98,8 @@ class ScoreJob:
             raise ValueError(f"{len(self.frame_seeds)} frame seeds for {self.n} frames")
         if self.frames is not None and self.frame_seeds is None and self.window != 1:
             raise ValueError("windows of several frames need frame_seeds for their VAE samples")
+        if self.explain and (self.window != 1 or self.noise_samples != 1 or self.frames is None):
+            raise ValueError("an explained job holds frames, one draw each (n = 1, K = 1)")
 
     @classmethod
     def of_window(
@@ -203,6 +207,26 @@ class FrameTerms:
     """Noise level of each frame's window's first draw."""
     rec_negative: np.ndarray | None = None
     """rec under the negative prompt, for the contrastive variant; None otherwise."""
+    explanation: Explanation | None = None
+    """What the reward compared, for jobs that asked (`ScoreJob.explain`); None otherwise."""
+
+
+@dataclass(frozen=True)
+class Explanation:
+    """Per frame of an explained job, at its draw's noise level: the noised input, the model's
+    denoised predictions with and without the prompt (decoded to pixels, R x R), and where the
+    prompt changed the prediction."""
+
+    noised: np.ndarray
+    """(N, R, R, 3) uint8: x_t, decoded."""
+    cond: np.ndarray
+    """(N, R, R, 3) uint8: the denoised prediction x0 under the prompt, decoded."""
+    uncond: np.ndarray
+    """(N, R, R, 3) uint8: the denoised prediction x0 under the unconditional prompt, decoded."""
+    difference: np.ndarray
+    """(N, R, R) float32 in [0, 1]: mean over RGB of |cond - uncond|, pixels in [0, 1]."""
+    synthetic: bool = False
+    """True when no model made it (the mock scorer's pooled 8 x 8 fake predictions)."""
 
 
 @dataclass(frozen=True)
@@ -322,6 +346,52 @@ def draw_batch_noise(
             if d.vae_noise is not None:
                 vae.append(d.vae_noise)
     return torch.cat(ts), torch.cat(eps), (torch.stack(vae) if vae else None)
+
+
+def predicted_x0(x_t: torch.Tensor, eps: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    """The denoised prediction (B, C, h, w): x0 = (x_t - sqrt(1 - a) eps) / sqrt(a), a (B,)."""
+    a = alpha_bar.to(x_t.dtype).reshape(-1, *([1] * (x_t.dim() - 1)))  # (B, 1, 1, 1)
+    return (x_t - (1.0 - a).sqrt() * eps) / a.sqrt()
+
+
+def explain_draws(jobs: Sequence[ScoreJob]) -> torch.Tensor:
+    """Indices (D,) into the flat draws of the draws of explained jobs (one per frame)."""
+    index, start = [], 0
+    for job in jobs:
+        if job.explain:
+            index.append(torch.arange(start, start + job.draws))
+        start += job.draws
+    return torch.cat(index) if index else torch.zeros(0, dtype=torch.int64)
+
+
+def attach_explanations(
+    jobs: Sequence[ScoreJob],
+    terms: list[FrameTerms],
+    noised: torch.Tensor,
+    cond: torch.Tensor,
+    uncond: torch.Tensor,
+    *,
+    synthetic: bool = False,
+) -> list[FrameTerms]:
+    """Each explained job's terms with its `Explanation`; pixels (D, 3, R, R) in [-1, 1] are the
+    explained draws in job order (`explain_draws`)."""
+
+    def image(x: torch.Tensor) -> np.ndarray:  # (D, 3, R, R) [-1, 1] -> (D, R, R, 3) uint8
+        x = ((x.float().clamp(-1, 1) + 1) * 127.5).round()
+        return x.permute(0, 2, 3, 1).to(torch.uint8).cpu().numpy()
+
+    diff = ((cond.float() - uncond.float()).abs().mean(dim=1) / 2).cpu().numpy()  # (D, R, R)
+    pics = [image(noised), image(cond), image(uncond)]
+    out, start = [], 0
+    for job, t in zip(jobs, terms, strict=True):
+        if not job.explain:
+            out.append(t)
+            continue
+        cut = slice(start, start + job.n)
+        start += job.n
+        explanation = Explanation(*(p[cut] for p in pics), diff[cut].astype(np.float32), synthetic)
+        out.append(replace(t, explanation=explanation))
+    return out
 
 
 def contrastive_draws(jobs: Sequence[ScoreJob]) -> torch.Tensor:
