@@ -410,13 +410,99 @@ def test_slurm_script_runs_tadpole_with_flags_it_has():
     values = {"$TASK": "humanoid-stand", "$PROMPT": "p", "$STEPS": "1", "$ACTORS": "1",
               "$ENVS_PER_ACTOR": "1", "$REWARD_REPLICAS": "1", "$RUN_DIR": "r",
               "$address": "127.0.0.1:6379"}  # fmt: skip
-    argv = [values.get(a, a) for a in argv]
+    argv = [values.get(a, a).replace("$share", "0.5") for a in argv]
     args = build_parser().parse_args(argv[2:])
     assert args.ray == "127.0.0.1:6379"
     requests = cluster.parse_resources(args.resources)
     assert requests["reward"]["gpu_node"] and requests["actor"]["cpu_node"]
     starts = [ln for ln in text.splitlines() if "ray start" in ln]
     assert any("gpu_node" in ln for ln in starts) and any("cpu_node" in ln for ln in starts)
+
+
+def test_slurm_reserves_the_gpu_on_the_head_node_only():
+    directives = [ln.split(None, 1)[1] for ln in SBATCH.read_text().splitlines()
+                  if ln.startswith("#SBATCH ")]  # fmt: skip
+    components: list[list[str]] = [[]]
+    for d in directives:
+        if d.strip() == "hetjob":
+            components.append([])
+        else:
+            components[-1].append(d)
+    gpu = [[d for d in c if re.match(r"--(gpus|gres=gpu|gpus-per-\w+)", d)] for c in components]
+    assert len(components) == 2 and gpu[0] and not gpu[1], components
+    assert "--nodes=1" in components[0]
+
+
+FAKES = {
+    # scontrol show hostnames LIST: one name a line
+    "scontrol": 'shift 2; echo "$1" | tr , "\\n"\n',
+    # srun [options] COMMAND...: the command, here
+    "srun": 'while [ "${1#-}" != "$1" ]; do [ "$1" = -w ] && shift; shift; done\n'
+    'case "$1" in hostname) echo 127.0.0.1 ;; *) exec "$@" ;; esac\n',
+    # ray start ... --block: a node that runs until it is stopped (or dies, FAKE_HEAD=dies)
+    "ray": 'case "$1" in\n'
+    '  health-check) [ "$FAKE_HEAD" = up ] ;;\n'
+    '  start) [ "$FAKE_HEAD" = dies ] && [ "$2" = --head ] && exit 3\n'
+    '         echo $$ >>"$FAKE_DIR/nodes"; exec sleep 600 ;;\n'
+    "esac\n",
+    # python3 - ADDRESS (the node count): FAKE_ALIVE; anything else: the real one
+    "python3": f'if [ "$1" = - ]; then cat >/dev/null; echo "$FAKE_ALIVE"; exit 0; fi\n'
+    f'exec {sys.executable} "$@"\n',
+    "tadpole": 'printf "%s\\n" "$@" >"$FAKE_DIR/tadpole-argv"\n',
+}
+
+
+def run_sbatch(tmp_path: Path, **fake: str) -> tuple[subprocess.CompletedProcess, list[int]]:
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    for name, body in FAKES.items():
+        (bindir / name).write_text("#!/bin/bash\n" + body)
+        (bindir / name).chmod(0o755)
+    env = {"PATH": f"{bindir}:/usr/bin:/bin", "FAKE_DIR": str(tmp_path),
+           "SLURM_JOB_NODELIST_HET_GROUP_0": "gpu1", "SLURM_JOB_NODELIST_HET_GROUP_1": "cpu1,cpu2",
+           "SLURM_SUBMIT_DIR": str(tmp_path), "SLURM_JOB_ID": "42", "HEAD_TIMEOUT_S": "2",
+           "JOIN_TIMEOUT_S": "2", "REWARD_REPLICAS": "2", **fake}  # fmt: skip
+    out = subprocess.run(["bash", str(SBATCH)], env=env, capture_output=True, text=True,
+                         timeout=120)  # fmt: skip
+    nodes = tmp_path / "nodes"
+    return out, [int(p) for p in nodes.read_text().split()] if nodes.exists() else []
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+
+
+@pytest.mark.parametrize(
+    "fake, reason",
+    [({"FAKE_HEAD": "down"}, "the Ray head on gpu1 did not answer within 2 s (HEAD_TIMEOUT_S)"),
+     ({"FAKE_HEAD": "dies"}, "the Ray head on gpu1 exited"),
+     ({"FAKE_HEAD": "up", "FAKE_ALIVE": "2"}, "only 2 of 3 Ray nodes joined within 2 s")],
+    ids=["head-silent", "head-exits", "node-missing"],
+)  # fmt: skip
+def test_slurm_script_gives_up_with_a_reason_and_stops_the_nodes_it_started(tmp_path, fake,
+                                                                            reason):  # fmt: skip
+    out, nodes = run_sbatch(tmp_path, **fake)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert f"tadpole: {reason}" in out.stderr, out.stderr
+    assert not (tmp_path / "tadpole-argv").exists(), "the job started anyway"
+    assert not [p for p in nodes if alive(p)], "a Ray node of the script is still running"
+
+
+def test_slurm_script_runs_the_job_once_every_node_joined(tmp_path):
+    out, nodes = run_sbatch(tmp_path, FAKE_HEAD="up", FAKE_ALIVE="3")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "3 Ray nodes up" in out.stdout and len(nodes) == 3
+    argv = (tmp_path / "tadpole-argv").read_text().splitlines()
+    args = build_parser().parse_args(argv[1:])
+    requests = cluster.parse_resources(args.resources)
+    # two replicas and the learner share the one GPU without asking for more than it has
+    assert requests["reward"]["GPU"] * 2 + requests["learner"]["GPU"] <= 1.0
+    assert requests["reward"]["GPU"] > 0.33 and args.reward_replicas == 2
+    assert not [p for p in nodes if alive(p)], "a Ray node of the script is still running"
 
 
 @pytest.mark.parametrize(
