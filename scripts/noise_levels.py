@@ -24,7 +24,7 @@ import torch
 
 from tadpole.actor.envs import make_env
 from tadpole.common.scoring import InProcessScorer
-from tadpole.runner import TOY_MODEL
+from tadpole.job.plan import TOY_MODEL
 from tadpole.server.diffusion import DiffusionScorer
 
 PROMPT = "a pole pointing up"

@@ -411,8 +411,8 @@ def _bench(args: argparse.Namespace) -> int:
 
 DELEGATED = {
     "run": (
-        "tadpole.runner",
-        "tadpole.runner:build_parser",
+        "tadpole.job.run",
+        "tadpole.job.plan:build_parser",
         "run it all locally: reward server(s), learner and actors",
     ),
     "actor": (

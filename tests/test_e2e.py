@@ -75,7 +75,7 @@ def check_rewards_are_the_servers(ep) -> None:
     """Replay the episode in MuJoCo, re-render it, and score it: the stored rewards match."""
     from tadpole.actor.envs import make_env
     from tadpole.actor.process import reward_seed, timestep_seed
-    from tadpole.runner import default_action_repeat
+    from tadpole.job.plan import default_action_repeat
     from tadpole.server.mock import MockScorer
     from tadpole.server.scorer import ScoreJob
 

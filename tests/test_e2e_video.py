@@ -39,7 +39,7 @@ def actor_seed(actor_id: str) -> int:
 def rerender(ep) -> np.ndarray:
     """o_0 and the frame after each step, replayed from the episode's seed and actions."""
     from tadpole.actor.envs import make_env
-    from tadpole.runner import default_action_repeat
+    from tadpole.job.plan import default_action_repeat
 
     env = make_env(
         TASK,

@@ -57,9 +57,9 @@ REFUSED = [
 
 @pytest.mark.parametrize(("argv", "expected"), REFUSED)
 def test_run_refuses_bad_settings_in_one_line(argv, expected, tmp_path, monkeypatch, capsys):
-    """In-process (`tadpole.runner.main`) to keep the suite short; the test above is the same
+    """In-process (`tadpole.job.run.main`) to keep the suite short; the test above is the same
     check through a real `tadpole` process."""
-    from tadpole import runner
+    from tadpole.job import run as runner
 
     monkeypatch.chdir(tmp_path)
     assert runner.main(argv) == 2

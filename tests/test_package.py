@@ -93,7 +93,7 @@ def test_core_install_runs_the_client_cli_without_torch(wheel, tmp_path):
     probe = "import importlib.util as u; print([m for m in ('torch', 'diffusers', 'mujoco', " \
         "'gymnasium') if u.find_spec(m)])"  # fmt: skip
     assert run([str(bin_ / "python"), "-c", probe]).stdout.strip() == "[]"
-    pick = "from tadpole.runner import RunConfig as R, choose_scorer as c; print(c(R(), False)[1])"
+    pick = "from tadpole.job.plan import RunConfig as R, choose_scorer as c; print(c(R(), False)[1])"
     toy = Path(run([str(bin_ / "python"), "-c", pick], cwd=tmp_path).stdout.strip())
     assert toy.is_relative_to(tmp_path / "venv")  # the wheel's copy of the shipped toy model
     assert (toy / "unet" / "diffusion_pytorch_model.safetensors").exists()

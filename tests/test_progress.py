@@ -9,10 +9,11 @@ import grpc
 import numpy as np
 import pytest
 
+from tadpole.job.plan import RunConfig, actor_episode_steps
+from tadpole.job.progress import learner_doing
 from tadpole.learner import process
 from tadpole.learner.process import LearnConfig, LearnerServer
 from tadpole.protos import learner_pb2, learner_pb2_grpc
-from tadpole.runner import RunConfig, _learner_doing, actor_episode_steps
 
 SMALL = ["seed_steps=40", "batch_size=16", "num_samples=32", "num_elites=4", "iterations=2"]
 
@@ -91,7 +92,7 @@ def test_the_learner_counts_the_actors_steps_before_any_episode_arrives(tmp_path
 def test_the_progress_line_says_what_the_learner_is_doing(acted, updates, target, line):
     info = SimpleNamespace(acted_steps=acted, seed_steps=1000, updates=updates,
                            updates_target=target)  # fmt: skip
-    assert _learner_doing(info) == line
+    assert learner_doing(info) == line
 
 
 @pytest.mark.parametrize(
@@ -119,7 +120,7 @@ def test_the_learner_is_told_the_episode_length_the_actors_run(settings, steps):
 def test_the_plot_shows_success_only_where_the_task_reports_it(tmp_path, task, column):
     import json
 
-    from tadpole.runner import eval_panel, plot
+    from tadpole.common.plot import eval_panel, plot
 
     assert eval_panel(task)[0] == column
     (tmp_path / "learner.json").write_text(

@@ -15,7 +15,8 @@ import pytest
 from tadpole.actor.config import ActorConfig
 from tadpole.common import lifeline
 from tadpole.common.threads import budget_for, env_for, parse_budget
-from tadpole.runner import Child, Run, RunConfig, given_options, make_plan
+from tadpole.job.local import Child, LocalBackend
+from tadpole.job.plan import RunConfig, given_options, make_plan
 
 
 def wait_exit(pid: int, timeout: float) -> bool:
@@ -81,27 +82,27 @@ def test_children_start_without_python_between_fork_and_exec(tmp_path, monkeypat
     assert seen["env"]["OMP_NUM_THREADS"] == "1"
 
 
-def _run(tmp_path: Path, **config) -> Run:
+def _run(tmp_path: Path, **config) -> LocalBackend:
     plan = make_plan(RunConfig(scorer="mock", **config), cuda=False)
-    run = Run(plan, tmp_path)
+    run = LocalBackend(plan, tmp_path)
     run.reward_address, run.learner_address = "127.0.0.1:1", "127.0.0.1:2"
     return run
 
 
 def test_restarts_build_argv_from_the_config_same_port_new_actor_id(tmp_path):
     run = _run(tmp_path)
-    server = Child("reward-0", run._server_builder(0), tmp_path)
+    server = Child("reward-0", run.server_builder(0), tmp_path)
     assert server.build(server)[server.build(server).index("--port") + 1] == "0"
     server.bound_port = 43210  # what it listened on the first time
     server.restarts = 1
     argv = server.build(server)
     assert argv[argv.index("--port") + 1] == "43210"
-    actor = Child("actor-0", run._actor_builder(0), tmp_path)
+    actor = Child("actor-0", run.actor_builder(0), tmp_path)
     assert actor.build(actor)[actor.build(actor).index("--actor-id") + 1] == "actor-0"
     actor.restarts = 2
     argv = actor.build(actor)
     assert argv[argv.index("--actor-id") + 1] == "actor-0~2"
-    learner = run.learner_argv(port=5555)
+    learner = run.argv.learner(5555, str(tmp_path / "port"))
     assert learner[learner.index("--port") + 1] == "5555"
     assert "train_steps=2000" in learner  # the run's length is the learner's train_steps
 
@@ -146,7 +147,7 @@ def test_the_runs_noise_level_reaches_every_actor(tmp_path, level):
     from tadpole.config import from_args
 
     run = _run(tmp_path, noise_level=level)
-    argv = run.actor_argv(0, "127.0.0.1:1", "127.0.0.1:2")
+    argv = run.argv.actor(0, "127.0.0.1:1", "127.0.0.1:2")
     module = argv.index("tadpole.actor.process")
     actor = from_args(ActorConfig, build_parser().parse_args(argv[module + 1 :]))
     assert actor.noise_level == level

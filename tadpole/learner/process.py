@@ -61,9 +61,11 @@ from tadpole.common.auth import (
 )
 from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode
+from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind
 from tadpole.common.status import abort, deadline_of, time_left
 from tadpole.common.threads import configure_torch
 from tadpole.config import from_args
+from tadpole.learner import budget
 from tadpole.learner.config import LearnConfig, build_parser
 from tadpole.learner.config import apply_overrides as apply_overrides  # re-exported
 from tadpole.learner.episode_log import EpisodeLog
@@ -74,6 +76,10 @@ from tadpole.protos import learner_pb2, learner_pb2_grpc
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = "tadpole.v1.LearnerService"
+LEARNER_WORK_CALLS = 28
+"""Act and PutEpisode calls in progress at once; more are refused (RESOURCE_EXHAUSTED)."""
+LEARNER_QUICK_CALLS = 4
+"""Health checks and GetInfo calls in progress at once, apart from the work calls."""
 CHECKPOINT = "checkpoint"
 METRICS_CSV = "metrics.csv"
 EVAL_CSV = "eval.csv"
@@ -206,6 +212,7 @@ class Learner:
         self._plans: dict[tuple[str, int], torch.Tensor] = {}
         self.env_steps = 0
         self.acted_steps = 0  # training Act rows served: the actors' env steps as they step
+        self.past_budget = 0  # training episodes dropped: they came once train_steps were in
         self.updates = 0
         self.train_episodes = 0
         self.log_records = 0
@@ -336,6 +343,11 @@ class Learner:
                 f"this learner's {self.config.task} has {self.obs_dim} and {self.action_dim}"
             )
         with self._lock:
+            fitted = budget.fit(ep, self.env_steps, self.cfg.train_steps)
+            if fitted is None:  # the budget is full: no training step past it
+                self.past_budget += 1
+                return False, False
+            ep = fitted
             if not self.log.append(ep):
                 return True, False
             self._ingest(ep)
@@ -409,10 +421,19 @@ class Learner:
     # --- training ---------------------------------------------------------------------------
 
     def updates_due(self) -> int:
-        if not self.config.train or self.env_steps < self.cfg.seed_steps:
+        """Updates owed and not done yet (none past train_steps, none within seeding)."""
+        if not self.config.train:
             return 0
-        steps = min(self.env_steps, self.cfg.train_steps)  # no updates past train_steps
-        return int(steps * self.cfg.updates_per_step) - self.updates
+        c = self.cfg
+        owed = budget.promised_updates(self.env_steps, c.train_steps, c.seed_steps,
+                                       c.updates_per_step)  # fmt: skip
+        return owed - self.updates
+
+    @property
+    def trained(self) -> bool:
+        """The job's end: train_steps env steps are in and their updates are done."""
+        c, per_step = self.cfg, self.cfg.updates_per_step if self.config.train else 0.0
+        return budget.trained(self.env_steps, self.updates, c.train_steps, c.seed_steps, per_step)
 
     def train_step(self) -> dict[str, float]:
         with self._lock:
@@ -784,6 +805,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             acted_steps=max(lr.acted_steps, lr.env_steps),
             updates=lr.updates,
             updates_target=lr.updates + max(lr.updates_due(), 0),
+            trained=lr.trained,
         )
 
 
@@ -792,25 +814,26 @@ class LearnerServer:
 
     def __init__(self, config: LearnConfig):
         self.config = config
+        # the one server builder (bind policy first: nothing is loaded for a refused address)
+        self.server = GrpcServer(
+            host=config.host,
+            port=config.port,
+            guarded=(SERVICE_NAME,),
+            work=Slots("learner calls", LEARNER_WORK_CALLS),
+            quick=LEARNER_QUICK_CALLS,
+            token=config.token,
+            allow_open=config.insecure_no_token,
+            tls_cert=config.tls_cert,
+            tls_key=config.tls_key,
+            max_message_bytes=int(config.max_message_mb * 2**20),
+            quick_methods=(f"/{SERVICE_NAME}/GetInfo",),
+            thread_prefix="tadpole-learn",
+        )
+        self.grpc, self.health = self.server.grpc, self.server.health
         self.learner = Learner(config)
         self.servicer = LearnerServicer(self.learner, config)
-        size = int(config.max_message_mb * 2**20)
-        interceptors = []
-        if config.token is not None:  # health stays open for orchestrators
-            interceptors.append(TokenInterceptor(config.token, {SERVICE_NAME}))
-        self._credentials = server_credentials(config.tls_cert, config.tls_key)
-        self.grpc = grpc.server(
-            futures.ThreadPoolExecutor(32, thread_name_prefix="tadpole-learn"),
-            interceptors=interceptors,
-            options=[
-                ("grpc.max_receive_message_length", size),
-                ("grpc.max_send_message_length", size),
-                ("grpc.so_reuseport", 0),
-            ],
-        )
         learner_pb2_grpc.add_LearnerServiceServicer_to_server(self.servicer, self.grpc)
-        self.health = health.HealthServicer()
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc)
+        self.server.enable_reflection()
         self._stop = threading.Event()
         self.failed = threading.Event()
         """Set when the training thread died: health is NOT_SERVING and `run` exits with 1."""
@@ -819,16 +842,8 @@ class LearnerServer:
         self.port = 0
 
     def start(self) -> int:
-        address = f"{self.config.host}:{self.config.port}"
-        if self._credentials is not None:
-            self.port = self.grpc.add_secure_port(address, self._credentials)
-        else:
-            self.port = self.grpc.add_insecure_port(address)
-        if self.port == 0:
-            raise OSError(f"could not listen on {address}")
-        self.grpc.start()
-        for name in ("", SERVICE_NAME):
-            self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        self.port = self.server.start()
+        self.server.set_health(True)
         self._trainer.start()
         return self.port
 
@@ -846,14 +861,13 @@ class LearnerServer:
             # it from its checkpoint and episode log.
             log.exception("the training thread failed; the learner stops")
             self.failure = e
-            for name in ("", SERVICE_NAME):
-                self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+            self.server.set_health(False)
             self.failed.set()
 
-    def stop(self, grace: float = 2.0) -> None:
-        """Stop serving, finish the current update, write a final checkpoint."""
-        self.health.enter_graceful_shutdown()
-        self.grpc.stop(grace).wait()
+    def stop(self, grace: float = 2.0) -> bool:
+        """Stop serving (bounded: `GrpcServer.stop`), finish the current update, write a final
+        checkpoint. False if grpcio did not confirm its stop (leave with os._exit then)."""
+        clean = self.server.stop(grace)
         self.servicer.batcher.close()
         self._stop.set()
         self.learner.wake()
@@ -861,6 +875,7 @@ class LearnerServer:
         if not self.failed.is_set():  # after a failed update the agent may be half-updated
             self.learner.checkpoint()
         self.learner.close()
+        return clean
 
 
 def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
@@ -884,7 +899,7 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
             signal.signal(sig, lambda *_: stop.set())
     last = 0.0
     while not stop.wait(1.0) and not server.failed.is_set():
-        if config.exit_when_trained and _trained(lr, config):
+        if config.exit_when_trained and lr.trained:
             break
         if time.monotonic() - last > 10:
             last = time.monotonic()
@@ -910,14 +925,8 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
     return 0
 
 
-def _trained(lr: Learner, config: LearnConfig) -> bool:
-    """The bounded job's end: train_steps env steps are in and their updates are done."""
-    updates = int(lr.cfg.train_steps * lr.cfg.updates_per_step) if config.train else 0
-    return lr.env_steps >= lr.cfg.train_steps and lr.updates >= updates
-
-
 def _final_plot(run_dir: Path) -> None:
-    from tadpole.runner import plot
+    from tadpole.common.plot import plot
 
     out = plot(run_dir)
     print(f"tadpole learn: step budget done; plot {out}", flush=True)
@@ -929,10 +938,13 @@ def main(argv: list[str] | None = None) -> int:
     config = from_args(LearnConfig, args)
     if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
         config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
+    if allow_open_from_env():
+        config = dataclasses.replace(config, insecure_no_token=True)
     try:
         if config.token is not None:
             validate_token(config.token)
         read_tls_files(config.tls_cert, config.tls_key)
+        check_bind(config.host, config.token, config.insecure_no_token, "drive the learner")
     except ValueError as e:
         print(f"tadpole learn: {e}", file=sys.stderr)
         return 2

@@ -1,4 +1,4 @@
-"""`tadpole run --ray ADDRESS`: the same job on a Ray cluster.
+"""The Ray backend (`tadpole run --ray ADDRESS`): the same job on a Ray cluster.
 
 Every process of the local run (the reward servers, the learner, the actors) becomes a Ray
 actor with resource requests. Each one runs exactly the command that `tadpole run` runs
@@ -18,8 +18,12 @@ the named Registry once the server listens, and an actor's Process resolves the 
 replicas (a comma list, balanced round-robin by the client) and the learner from it. No host
 list is written by hand.
 
+It implements the backend protocol of `tadpole.job.backend` (start, poll, stop_actors,
+evaluate, stop); the argv of every process comes from `tadpole.job.argv`, as locally.
+
 Faults use Ray's own restart mechanism (`max_restarts`), not our supervisor loop: a Process
-whose child exits unexpectedly exits too, and Ray starts it again with the same arguments. A
+whose child exits unexpectedly (during start-up too) exits as well, and Ray starts it again
+with the same arguments. A
 restarted server binds the port it had when it comes back on the same node, so clients
 reconnect transparently; a restarted actor comes back under a new actor id (`actor-0~1`),
 since its unacknowledged episodes died with it; the learner resumes from its checkpoint and
@@ -40,7 +44,6 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,9 +51,11 @@ from typing import Any
 import ray
 
 from tadpole.common import lifeline
-from tadpole.runner import Plan, Run, RunFailed
+from tadpole.job.argv import JobArgv
+from tadpole.job.backend import Interrupted, RunFailed
+from tadpole.job.plan import MAX_RESTARTS, Plan
+from tadpole.job.resources import _order, describe, ray_options, scale_target
 
-ROLES = ("reward", "learner", "actor")
 REWARD, LEARNER = "<tadpole:reward>", "<tadpole:learner>"
 """Whole-argument placeholders that a Process resolves through the Registry at each start."""
 HOST, PORT, PORT_FILE = "<tadpole:host>", "<tadpole:port>", "<tadpole:port-file>"
@@ -60,57 +65,6 @@ REGISTRY = "registry"
 """The Registry's actor name in the job's Ray namespace."""
 ACTOR_ID = "<tadpole:actor-id>"
 """Placeholder for an actor's id: NAME on the first start, NAME~k after the k-th restart."""
-MAX_RESTARTS = 3
-"""Restarts Ray grants each process before the run fails (as the local run's limit)."""
-
-
-# --- resource requests ---------------------------------------------------------------------
-
-
-def parse_resources(specs: Iterable[str]) -> dict[str, dict[str, float]]:
-    """`ROLE:KEY=VALUE[,KEY=VALUE...]` -> {role: {key: value}}; keys CPU, GPU, memory, custom.
-
-    >>> parse_resources(["reward:GPU=1,gpu_node=1", "actor:CPU=2"])
-    {'reward': {'GPU': 1.0, 'gpu_node': 1.0}, 'actor': {'CPU': 2.0}}
-    """
-    out: dict[str, dict[str, float]] = {}
-    for spec in specs:
-        role, sep, rest = spec.partition(":")
-        if not sep or role not in ROLES or not rest:
-            raise ValueError(
-                f"bad resource request {spec!r}: expected ROLE:KEY=VALUE[,KEY=VALUE] with ROLE "
-                f"one of {', '.join(ROLES)} (e.g. reward:GPU=1 or actor:CPU=1,cpu_node=1)"
-            )
-        for item in rest.split(","):
-            key, eq, value = item.partition("=")
-            try:
-                amount = float(value)
-            except ValueError:
-                amount = -1.0
-            if not eq or not key or amount < 0:
-                raise ValueError(f"bad resource {item!r} in {spec!r}: expected KEY=NUMBER >= 0")
-            out.setdefault(role, {})[key] = amount
-    return out
-
-
-def default_resources(cluster: dict[str, float]) -> dict[str, dict[str, float]]:
-    """One GPU each for the reward replicas and the learner where the cluster has GPUs."""
-    accel = {"GPU": 1.0} if cluster.get("GPU", 0.0) >= 1.0 else {"CPU": 1.0}
-    return {"reward": dict(accel), "learner": dict(accel), "actor": {"CPU": 1.0}}
-
-
-def ray_options(request: dict[str, float]) -> dict[str, Any]:
-    """A resource request as `ActorClass.options(...)` keywords."""
-    custom = {k: v for k, v in request.items() if k not in ("CPU", "GPU", "memory")}
-    options: dict[str, Any] = {
-        "num_cpus": request.get("CPU", 0.0),
-        "num_gpus": request.get("GPU", 0.0),
-    }
-    if "memory" in request:
-        options["memory"] = request["memory"]
-    if custom:
-        options["resources"] = custom
-    return options
 
 
 # --- the Ray actors ------------------------------------------------------------------------
@@ -126,6 +80,7 @@ class Spec:
     server: bool = False  # listens on PORT and writes PORT_FILE; registered once it does
     actor_id: str | None = None  # the base id behind ACTOR_ID
     env: dict[str, str] = field(default_factory=dict)
+    finite: bool = False  # runs to its own end (the evaluation actor): its exit is no fault
 
 
 @ray.remote(num_cpus=0)
@@ -136,6 +91,7 @@ class Registry:
         self.addresses: dict[str, tuple[str, int]] = {}
         self.starts: dict[str, int] = {}
         self.pids: dict[str, dict[str, Any]] = {}
+        self.failures: dict[str, str] = {}
 
     def started(self, name: str) -> int:
         """Count a start of `name`; returns how many came before it."""
@@ -157,6 +113,14 @@ class Registry:
     def report(self, name: str, where: dict[str, Any]) -> None:
         self.pids[name] = where
 
+    def fail(self, name: str, why: str) -> None:
+        """Why `name`'s last start failed (the driver says it once Ray gives up on it)."""
+        self.failures[name] = why
+
+    def failure(self, name: str) -> tuple[int, str | None]:
+        """(starts so far, why the last one failed) of `name`."""
+        return self.starts.get(name, 0), self.failures.get(name)
+
     def placement(self) -> dict[str, dict[str, Any]]:
         return dict(self.pids)
 
@@ -164,11 +128,6 @@ class Registry:
 def _get(ref: Any) -> Any:
     """ray.get of one reference (its stubs type every result as a list)."""
     return ray.get(ref)
-
-
-def _order(name: str) -> tuple[str, int]:
-    base, _, num = name.rpartition("-")
-    return (base, int(num)) if num.isdigit() else (name, -1)
 
 
 @ray.remote(num_cpus=0)
@@ -181,7 +140,7 @@ class Process:
     def __init__(self, spec: Spec) -> None:
         self.spec = spec
         self.registry = registry = ray.get_actor(REGISTRY)
-        self.stopping = False
+        self.stopping = spec.finite
         self.host: str = ray.util.get_node_ip_address()
         self.start_no: int = _get(registry.started.remote(spec.name))
         self.tmp: str = tempfile.mkdtemp(prefix=f"tadpole-{spec.name}-")
@@ -219,13 +178,17 @@ class Process:
         return arg
 
     def _wait_port(self) -> int:
+        """The child's port once it listens. A child that exits first is a fault like a later
+        exit: this actor exits, and Ray restarts it (the Registry keeps why, for the driver)."""
         path = Path(self.tmp) / "port"
         while not path.exists():
             if self.proc.poll() is not None:
-                raise RuntimeError(
-                    f"{self.spec.name} exited with code {self.proc.returncode} before it "
-                    f"listened; see {self.spec.log}"
-                )
+                why = (f"{self.spec.name} exited with code {self.proc.returncode} before it "
+                       f"listened; see {self.spec.log}")  # fmt: skip
+                ray.get(self.registry.fail.remote(self.spec.name, why))
+                with open(self.spec.log, "a") as log:
+                    print(f"tadpole ray: {why}", file=log)
+                os._exit(1)
             time.sleep(0.05)
         return int(path.read_text())
 
@@ -249,10 +212,10 @@ class Process:
             "start": self.start_no,
         }
 
-    def wait(self) -> int:
-        """Wait for the child to exit by itself (an evaluation actor); its exit code."""
-        self.stopping = True
-        return self.proc.wait()
+    def poll(self) -> int | None:
+        """The child's exit code, None while it runs (the driver polls an evaluation actor,
+        so that a `stop` call is never queued behind a wait)."""
+        return self.proc.poll()
 
     def stop(self, timeout_s: float = 60.0) -> int:
         """SIGTERM the child, wait for it (SIGKILL after `timeout_s`); its exit code."""
@@ -266,30 +229,48 @@ class Process:
         return self.proc.wait()
 
 
-# --- the job -------------------------------------------------------------------------------
+def connect(address: str) -> dict[str, float]:
+    """Join the Ray cluster at `address` (or `auto`); its total resources."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    ray.init(address=address, log_to_driver=False, namespace=f"tadpole-{os.getpid()}")
+    return {k: float(v) for k, v in ray.cluster_resources().items()}
 
 
-@dataclass
-class RayJob:
-    """The processes of one run on a Ray cluster, started, watched and stopped by the driver."""
+# --- the backend ---------------------------------------------------------------------------
 
-    run: Any  # tadpole.runner.Run: the argv builders and the run folder
-    resources: dict[str, dict[str, float]]
-    registry: Any = None
-    handles: dict[str, Any] = field(default_factory=dict)
-    env: dict[str, str] = field(default_factory=dict)  # for every process (the token)
+
+class RayBackend:
+    """The job's processes as Ray actors, placed and restarted by Ray (see the module text).
+
+    The plan, the run folder, the argv of every process, the progress and the learner's
+    "done" are the driver's, as for the local backend; this only starts, watches and stops.
+    """
+
+    def __init__(self, plan: Plan, run_dir: Path, resources: dict[str, dict[str, float]]):
+        # servers listen beyond loopback on a cluster: never without a token
+        token = os.environ.setdefault("TADPOLE_TOKEN", secrets.token_urlsafe(24))
+        self.argv = JobArgv(plan, run_dir)
+        self.cfg = self.argv.cfg
+        self.run_dir = run_dir
+        self.resources = resources
+        self.env = {"TADPOLE_TOKEN": token}  # for every process
+        self.registry: Any = None
+        self.handles: dict[str, Any] = {}
+        self.restarts: dict[str, int] = {}  # each process's restart limit
+        self.target = self.cfg.actors
+        self.training = True
+        self.placement_path = run_dir / "placement.json"
+        self._announced: dict[str, int] = {}
+        self.reward_address = self.learner_address = ""
+
+    def describe(self) -> list[str]:
+        return [f"on Ray; resources per process {self.resources}"]
+
+    # -- specs ------------------------------------------------------------------------------
 
     def spec(self, name: str, argv: list[str], **kw: Any) -> Spec:
-        log = str(self.run.run_dir / "logs" / f"{name}.log")
+        log = str(self.run_dir / "logs" / f"{name}.log")
         return Spec(name=name, argv=argv, log=log, env=self.env, **kw)
-
-    def launch(self, role: str, spec: Spec, restarts: int = MAX_RESTARTS) -> Any:
-        options = ray_options(self.resources[role])
-        handle = Process.options(  # type: ignore[attr-defined]
-            name=f"{spec.name}", max_restarts=restarts, max_task_retries=0, **options
-        ).remote(spec)
-        self.handles[spec.name] = handle
-        return handle
 
     def server_spec(self, name: str, argv: list[str]) -> Spec:
         # the last occurrence of a flag wins: listen on this node's address, on a port that
@@ -297,37 +278,64 @@ class RayJob:
         argv = [*argv, "--host", HOST, "--port", PORT, "--port-file", PORT_FILE]
         return self.spec(name, argv, server=True)
 
-    def actor_spec(self, i: int, extra: list[str] | None = None, name: str | None = None) -> Spec:
-        run = self.run
-        base = name or run.actor_id(i)
-        argv = [*run.actor_argv(i, REWARD, LEARNER), "--actor-id", ACTOR_ID, *(extra or [])]
+    def actor_spec(self, i: int) -> Spec:
+        base = self.argv.actor_id(i)
+        argv = [*self.argv.actor(i, REWARD, LEARNER), "--actor-id", ACTOR_ID]
         return self.spec(base, argv, actor_id=base)
 
-    def start(self, actors: int) -> None:
-        run = self.run
-        self.registry = Registry.options(name=REGISTRY).remote()  # type: ignore[attr-defined]
-        servers = [
-            self.launch("reward", self.server_spec(f"reward-{i}", run.server_argv(i)))
-            for i in range(run.cfg.reward_replicas)
-        ]
-        learner = self.launch("learner", self.server_spec("learner", run.learner_argv()))
-        self.started([*servers, learner])
-        run.reward_address = ",".join(ray.get(self.registry.lookup.remote("reward-")))
-        run.learner_address = ray.get(self.registry.lookup.remote("learner"))[0]
-        self.scale(actors)
+    def launch(self, role: str, spec: Spec, restarts: int = MAX_RESTARTS) -> Any:
+        options = ray_options(self.resources[role])
+        handle = Process.options(  # type: ignore[attr-defined]
+            name=f"{spec.name}", max_restarts=restarts, max_task_retries=0, **options
+        ).remote(spec)
+        self.handles[spec.name] = handle
+        self.restarts[spec.name] = restarts
+        return handle
 
-    def started(self, handles: list[Any]) -> None:
-        """Wait until each process runs (a server: listens); RunFailed if one cannot start."""
+    # -- the protocol -----------------------------------------------------------------------
+
+    def start(self, stop: threading.Event) -> None:
+        self.registry = Registry.options(name=REGISTRY).remote()  # type: ignore[attr-defined]
+        names = [f"reward-{i}" for i in range(self.cfg.reward_replicas)]
+        for i, name in enumerate(names):
+            self.launch("reward", self.server_spec(name, self.argv.server(i, 0, "-")))
+        self.launch("learner", self.server_spec("learner", self.argv.learner(0, "-")))
+        self._started([*names, "learner"], stop)
+        self.reward_address = ",".join(ray.get(self.registry.lookup.remote("reward-")))
+        self.learner_address = ray.get(self.registry.lookup.remote("learner"))[0]
+        self.scale(self.target)
+        self._write_placement()
+
+    def _dead_for_good(self, name: str) -> str | None:
+        """Why `name` cannot come back (Ray's restarts are used up), else None."""
+        starts, why = ray.get(self.registry.failure.remote(name))
+        if starts <= self.restarts.get(name, MAX_RESTARTS):
+            return None  # Ray restarts it
+        return why or f"it died {starts} times"
+
+    def _started(self, names: list[str], stop: threading.Event) -> None:
+        """Wait until each process runs (a server: listens); a start-up death is restarted by
+        Ray like a later one; RunFailed once one is out of restarts; Interrupted on a signal."""
         from ray.exceptions import RayActorError
 
-        for handle in handles:
-            name = next(n for n, h in self.handles.items() if h is handle)
-            try:
-                ray.get(handle.where.remote())
-            except RayActorError as e:
-                cause = [ln for ln in str(e).splitlines() if ln.startswith("RuntimeError: ")]
-                why = cause[-1].removeprefix("RuntimeError: ") if cause else str(e).splitlines()[0]
-                raise RunFailed(f"{name} could not start: {why}") from None
+        until = time.monotonic() + self.cfg.start_timeout_s
+        pending = {self.handles[n].where.remote(): n for n in names}
+        while pending:
+            if stop.is_set():
+                raise Interrupted("interrupted while the processes started")
+            if time.monotonic() > until:
+                late = ", ".join(sorted(pending.values()))
+                raise TimeoutError(f"{late} not running within {self.cfg.start_timeout_s:.0f} s")
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            for ref in done:
+                name = pending.pop(ref)
+                try:
+                    ray.get(ref)
+                except RayActorError as e:
+                    why = self._dead_for_good(name)
+                    if why is not None:
+                        raise RunFailed(f"{name} could not start: {why}") from e
+                    pending[self.handles[name].where.remote()] = name  # ask it again
 
     def actor_names(self) -> list[str]:
         return sorted((n for n in self.handles if n.startswith("actor-")), key=_order)
@@ -343,122 +351,9 @@ class RayJob:
     def placement(self) -> dict[str, dict[str, Any]]:
         return dict(ray.get(self.registry.placement.remote()))
 
-    def check(self) -> None:
-        """Raise if a process is dead for good (Ray's restarts are used up)."""
-        from ray.exceptions import ActorDiedError, ActorUnavailableError
-
-        pings = {name: h.where.remote() for name, h in self.handles.items()}
-        for name, ref in pings.items():
-            try:
-                ray.get(ref, timeout=30.0)
-            except (ActorUnavailableError, ray.exceptions.GetTimeoutError):
-                continue  # restarting
-            except ActorDiedError as e:
-                raise RunFailed(
-                    f"{name} died after {MAX_RESTARTS} restarts; see its log in "
-                    f"{self.run.run_dir / 'logs'}: {str(e).splitlines()[0]}"
-                ) from None
-
-    def eval_episode(self) -> int:
-        """One final evaluation episode on an actor node, run to its end; its exit code."""
-        p = self.run.plan
-        name = f"eval.r{p.incarnation}"
-        spec = self.actor_spec(len(self.actor_names()), ["--eval-only", "--episodes", "1"], name)
-        handle = self.launch("actor", spec, restarts=0)
-        code = int(ray.get(handle.wait.remote()))
-        self.handles.pop(name)
-        ray.kill(handle, no_restart=True)
-        return code
-
-    def stop(self) -> dict[str, int | None]:
-        """Actors first (they flush to the learner), then the learner, then the servers."""
-        codes: dict[str, int | None] = {}
-        groups = (
-            self.actor_names(),
-            [n for n in self.handles if n == "learner"],
-            [n for n in self.handles if n.startswith("reward-")],
-        )
-        for group in groups:
-            refs = {name: self.handles[name].stop.remote() for name in group}
-            for name, ref in refs.items():
-                try:
-                    codes[name] = int(ray.get(ref, timeout=90.0))
-                except Exception:  # noqa: BLE001 - dead or unreachable: nothing left to stop
-                    codes[name] = None
-        for handle in self.handles.values():
-            ray.kill(handle, no_restart=True)
-        self.handles.clear()
-        return codes
-
-
-def scale_target(run_dir: Path) -> int | None:
-    """The actor count `tadpole scale RUN --actors N` asked for, if any."""
-    path = run_dir / "scale.json"
-    if not path.exists():
-        return None
-    try:
-        return int(json.loads(path.read_text())["actors"])
-    except (ValueError, KeyError, TypeError):
-        return None
-
-
-def connect(address: str) -> dict[str, float]:
-    """Join the Ray cluster at `address` (or `auto`); its total resources."""
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    ray.init(address=address, log_to_driver=False, namespace=f"tadpole-{os.getpid()}")
-    return {k: float(v) for k, v in ray.cluster_resources().items()}
-
-
-def describe(placement: dict[str, dict[str, Any]], nodes: list[dict[str, Any]]) -> list[str]:
-    """One line per process: where it runs and what the node offers."""
-    by_id = {n["NodeID"]: n for n in nodes}
-    lines = []
-    for name in sorted(placement, key=_order):
-        where = placement[name]
-        node = by_id.get(where["node_id"], {})
-        custom = sorted(
-            k
-            for k in node.get("Resources", {})
-            if k not in ("CPU", "GPU", "memory", "object_store_memory")
-            and not k.startswith("node:")
-            and not k.startswith("accelerator_type")
-        )
-        port = f" port {where['port']}" if where.get("port") else ""
-        port += f", restart {where['start']}" if where.get("start") else ""
-        lines.append(
-            f"{name} on node {where['node_id'][:8]} ({where['host']}){port}"
-            + (f" [{', '.join(custom)}]" if custom else "")
-        )
-    return lines
-
-
-# --- the driver's side of `tadpole run --ray` ----------------------------------------------
-
-
-class RayRun(Run):
-    """`tadpole run`'s Run with Ray placing and restarting the processes.
-
-    The plan, the run folder, the argv of every process and the progress display are the
-    local run's; only starting, watching and stopping differ.
-    """
-
-    def __init__(self, plan: Plan, run_dir: Path, resources: dict[str, dict[str, float]]):
-        # servers listen beyond loopback on a cluster: never without a token
-        token = os.environ.setdefault("TADPOLE_TOKEN", secrets.token_urlsafe(24))
-        super().__init__(plan, run_dir)
-        self.job = RayJob(run=self, resources=resources, env={"TADPOLE_TOKEN": token})
-        self.target = self.cfg.actors
-        self.placement_path = run_dir / "placement.json"
-        self._announced: dict[str, int] = {}
-
-    def start(self) -> None:
-        print(f"tadpole run: on Ray; resources per process {self.job.resources}", flush=True)
-        self.job.start(self.target)
-        self._write_placement()
-
     def _write_placement(self) -> None:
-        placement = self.job.placement()
-        current = {n: placement[n] for n in self.job.handles if n in placement}
+        placement = self.placement()
+        current = {n: placement[n] for n in self.handles if n in placement}
         tmp = self.placement_path.with_suffix(".tmp")
         tmp.write_text(json.dumps(current, indent=2, sort_keys=True) + "\n")
         os.replace(tmp, self.placement_path)
@@ -470,29 +365,73 @@ class RayRun(Run):
                 print(f"tadpole run: {line}", flush=True)
             self._announced |= {n: w["start"] for n, w in fresh.items()}
 
-    def check(self) -> None:
-        self.job.check()
+    def _check(self) -> None:
+        """Raise if a process is dead for good (Ray's restarts are used up)."""
+        from ray.exceptions import ActorDiedError, ActorUnavailableError
+
+        pings = {name: h.where.remote() for name, h in self.handles.items()}
+        for name, ref in pings.items():
+            try:
+                ray.get(ref, timeout=30.0)
+            except (ActorUnavailableError, ray.exceptions.GetTimeoutError):
+                continue  # restarting
+            except ActorDiedError as e:
+                if self._dead_for_good(name) is None:
+                    continue  # it died with this ping in flight; Ray restarts it
+                raise RunFailed(
+                    f"{name} died after {MAX_RESTARTS} restarts; see its log in "
+                    f"{self.run_dir / 'logs'}: {str(e).splitlines()[0]}"
+                ) from None
+
+    def poll(self) -> None:
+        self._check()
         target = scale_target(self.run_dir)
-        if target is not None and target != self.target:
+        if self.training and target is not None and target != self.target:
             print(f"tadpole run: scaling to {target} actors (was {self.target})", flush=True)
             self.target = target
-            self.job.scale(target)
+            self.scale(target)
         self._write_placement()
 
     def stop_actors(self) -> None:
-        self.job.scale(0)
+        self.training = False  # poll() no longer follows scale.json
+        self.scale(0)
 
-    def eval_episode(self) -> int:
-        code = self.job.eval_episode()
+    def evaluate(self, stop: threading.Event) -> int:
+        """The final evaluation (`JobArgv.evaluation`: the plan's episode count) on an actor
+        node, run to its end; a signal stops it (Interrupted)."""
+        name = self.argv.eval_id()
+        argv = [*self.argv.evaluation(REWARD, LEARNER, name), "--actor-id", ACTOR_ID]
+        handle = self.launch("actor", self.spec(name, argv, actor_id=name, finite=True), 0)
+        self._started([name], stop)
+        while (code := ray.get(handle.poll.remote(), timeout=60.0)) is None:
+            if stop.wait(0.5):
+                raise Interrupted("interrupted during the final evaluation")  # stop() ends it
+        self.handles.pop(name)
+        ray.kill(handle, no_restart=True)
         if code != 0:
-            raise RunFailed(f"the evaluation actor exited with code {code}")
-        return code
+            raise RunFailed(f"the evaluation actor exited with code {code}; see its log in "
+                            f"{self.run_dir / 'logs' / (name + '.log')}")  # fmt: skip
+        return int(code)
 
     def stop(self) -> dict[str, int | None]:
+        """Actors first (they flush to the learner), then the learner, then the servers."""
+        codes: dict[str, int | None] = {}
+        groups = (
+            [n for n in self.handles if n.startswith(("actor-", "eval."))],
+            [n for n in self.handles if n == "learner"],
+            [n for n in self.handles if n.startswith("reward-")],
+        )
         try:
-            codes = self.job.stop()
+            for group in groups:
+                refs = {name: self.handles[name].stop.remote() for name in group}
+                for name, ref in refs.items():
+                    try:
+                        codes[name] = int(ray.get(ref, timeout=90.0))
+                    except Exception:  # noqa: BLE001 - dead or unreachable: nothing to stop
+                        codes[name] = None
+            for handle in self.handles.values():
+                ray.kill(handle, no_restart=True)
+            self.handles.clear()
         finally:
-            if self._learner_channel is not None:
-                self._learner_channel.close()
             ray.shutdown()
         return codes
