@@ -509,19 +509,26 @@ def test_a_body_shorter_than_its_content_length_is_408(serve):
         http_server.stop()
 
 
-def test_connections_past_the_bound_are_closed_on_accept(serve):
+def test_a_connection_past_the_bound_evicts_the_one_waiting_longest_for_a_head(serve):
+    """(Connections inside a request are never evicted: tests/test_http_hostile.py.)"""
     server = serve(scorer="mock")
     http_server = HttpServer(create_app(lambda: server.core), max_connections=3)
     port = http_server.start()
     try:
         held = [raw_connection(port) for _ in range(3)]
-        extra = raw_connection(port)
-        assert closed_by_server(extra)
-        for conn in held:
-            conn.close()
         from test_server_limits import wait_until
 
         state = http_server.server.server_state
+        wait_until(lambda: len(state.connections) == 3, "the server accepted the three")
+        extra = raw_connection(port)
+        assert closed_by_server(held[0])  # the oldest silent one made room
+        extra.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        answer = b""
+        while chunk := extra.recv(65536):
+            answer += chunk
+        assert answer.startswith(b"HTTP/1.1 200") and b"SERVING" in answer
+        for conn in held:
+            conn.close()
         wait_until(lambda: not state.connections, "the server saw the clients close")
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
             assert client.get("/healthz").status_code == 200
@@ -534,7 +541,8 @@ def test_accept_failures_are_logged_as_one_rate_limited_line(monkeypatch, caplog
     seconds."""
     import asyncio
 
-    from tadpole.server.http import guard, server as http_module
+    from tadpole.server.http import guard
+    from tadpole.server.http import server as http_module
 
     monkeypatch.setattr(http_module, "_LOOP_LOG", guard.RateLimitedLog(every_s=3600))
     loop = asyncio.new_event_loop()
