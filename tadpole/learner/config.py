@@ -348,6 +348,13 @@ class LearnConfig:
             "default: $TADPOLE_TOKEN"
         },
     )
+    insecure_no_token: bool = field(
+        default=False,
+        metadata={
+            "help": "allow listening beyond loopback without a token (anyone who reaches the "
+            "port can drive the learner); also TADPOLE_ALLOW_NO_TOKEN=1"
+        },
+    )
     tls_cert: str | None = field(
         default=None, metadata={"help": "PEM certificate chain: serve over TLS (with --tls-key)"}
     )

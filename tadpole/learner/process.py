@@ -41,7 +41,6 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,21 +48,15 @@ from typing import Any
 import grpc
 import numpy as np
 import torch
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 import tadpole
-from tadpole.common.auth import (
-    TOKEN_ENV,
-    TokenInterceptor,
-    read_tls_files,
-    server_credentials,
-    validate_token,
-)
+from tadpole.common.auth import TOKEN_ENV, read_tls_files, validate_token
 from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode
 from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind
 from tadpole.common.status import abort, deadline_of, time_left
 from tadpole.common.threads import configure_torch
+from tadpole.common.transport import Slots
 from tadpole.config import from_args
 from tadpole.learner import budget
 from tadpole.learner.config import LearnConfig, build_parser
