@@ -39,6 +39,7 @@ from tadpole.server.http.codec import (
     response_encoding,
     to_job,
 )
+from tadpole.server.http.explain import explain_route
 from tadpole.server.http.guard import (
     BodyBudget,
     HttpAdmission,
@@ -123,6 +124,7 @@ def create_app(
     guard, unauthorized = _token_guard(token, metrics)
     _score_route(app, current, admission, metrics, guard, unauthorized)
     _info_routes(app, current, metrics, guard, unauthorized)
+    explain_route(app, current, admission, metrics, guard, unauthorized)  # POST /v1/explain
     app.openapi = _openapi(app, core, config)  # type: ignore[method-assign]
     return app
 
