@@ -54,7 +54,7 @@ from tadpole.common.auth import TOKEN_ENV, read_tls_files, validate_token
 from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode
 from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind
-from tadpole.common.status import abort, deadline_of, time_left
+from tadpole.common.status import InvalidRequest, abort, deadline_of, time_left
 from tadpole.common.threads import configure_torch
 from tadpole.common.transport import Slots
 from tadpole.config import from_args
@@ -88,8 +88,8 @@ class _ActItem:
     eval: bool
 
 
-class InvalidAct(ValueError):
-    pass
+class InvalidAct(InvalidRequest):
+    """An Act request that cannot be planned for (INVALID_ARGUMENT, through `status_for`)."""
 
 
 def _decode_states(request: learner_pb2.ActRequest, obs_dim: int, max_rows: int) -> np.ndarray:
@@ -205,7 +205,7 @@ class Learner:
         self._plans: dict[tuple[str, int], torch.Tensor] = {}
         self.env_steps = 0
         self.acted_steps = 0  # training Act rows served: the actors' env steps as they step
-        self.past_budget = 0  # training episodes dropped: they came once train_steps were in
+        self.past_budget = 0  # training episodes logged once train_steps were in: not trained on
         self.updates = 0
         self.train_episodes = 0
         self.log_records = 0
@@ -318,12 +318,18 @@ class Learner:
     # --- episodes ---------------------------------------------------------------------------
 
     def _ingest(self, ep: Episode) -> None:
-        """Count a logged episode and, unless it is an evaluation one, add it to the replay."""
+        """Count a logged episode and, unless it is an evaluation one, add it to the replay:
+        as much of it as the step budget takes (`budget.fit`; the log keeps it whole)."""
         self.log_records += 1
         if ep.eval:
             return
         if ep.obs.shape[1] != self.obs_dim or ep.action.shape[1] != self.action_dim:
             return  # refused at upload; never in a healthy log
+        fitted = budget.fit(ep, self.env_steps, self.cfg.train_steps)
+        if fitted is None:  # the budget is full: logged (delivered), not trained on
+            self.past_budget += 1
+            return
+        ep = fitted
         self.replay.add_episode(ep.obs, ep.action, ep.reward)
         self.env_steps += ep.steps
         self.train_episodes += 1
@@ -336,11 +342,6 @@ class Learner:
                 f"this learner's {self.config.task} has {self.obs_dim} and {self.action_dim}"
             )
         with self._lock:
-            fitted = budget.fit(ep, self.env_steps, self.cfg.train_steps)
-            if fitted is None:  # the budget is full: no training step past it
-                self.past_budget += 1
-                return False, False
-            ep = fitted
             if not self.log.append(ep):
                 return True, False
             self._ingest(ep)
@@ -735,7 +736,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             if not request.actor_id:
                 raise InvalidAct("actor_id is required")
         except InvalidAct as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            abort(context, e)
         item = _ActItem(
             request.actor_id,
             states,
@@ -767,7 +768,7 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
                 )
             duplicate, request_eval = self.learner.put_episode(ep)
         except EpisodeError as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"bad episode: {e}")
+            abort(context, InvalidRequest(f"bad episode: {e}"))
         return learner_pb2.EpisodeAck(
             actor_id=request.actor_id,
             episode=request.episode,
