@@ -10,9 +10,10 @@ against the prompt and returns `weight * text_reward` in place of the env's rewa
 `info["rec"]` (and `info["rec_negative"]` for the contrastive variant), and
 `info["reward_seed"]` is the seed the frame was scored with.
 
-Seeds are deterministic: frame `step` of episode `episode` of sub-env `index` is scored with a
-hash of `(seed, index, episode, step)`, so the same trajectory gets the same rewards from the
-same server and model, whatever else shares its batches. Episodes count resets from 0.
+Seeds are deterministic: frame `step` of episode `episode` of sub-env `index` is scored with
+`tadpole.common.seeds.frame_seed(seed, index, episode, step)`, so the same trajectory gets the
+same rewards from the same server and model, whatever else shares its batches. Episodes count
+resets from 0.
 
 The noise level t is drawn once per episode by default (`noise_level="episode"`, the
 authors' draw; the source noise stays fresh per frame): every frame of an episode is sent
@@ -36,24 +37,13 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from PIL import Image
 
 from tadpole.common.scoring import FrameScorer, RewardResult
+from tadpole.common.seeds import frame_seed, timestep_seed, video_seed
 
 Mode = Literal["replace", "add"]
 NoiseLevel = Literal["episode", "frame"]
 Alignment = Literal["reset", "step"]
 Camera = int | str
 Size = int | tuple[int, int]
-
-
-def frame_seed(seed: int, index: int, episode: int, step: int) -> int:
-    """The noise seed of one scored frame: a 64-bit hash of (seed, sub-env, episode, step)."""
-    words = np.random.SeedSequence([seed, index, episode, step]).generate_state(1, np.uint64)
-    return int(words[0])
-
-
-def timestep_seed(seed: int, index: int, episode: int) -> int:
-    """The seed of one episode's noise level t: a 64-bit hash of (seed, sub-env, episode)."""
-    words = np.random.SeedSequence([0x74, seed, index, episode]).generate_state(1, np.uint64)
-    return int(words[0])
 
 
 def frame_size(size: Size | None) -> tuple[int, int] | None:
@@ -391,7 +381,7 @@ class TadpoleVideoReward(gym.Wrapper):
     `info["text_rewards"]`, the (T,) per-step array. `mode="add"` adds the env's own reward at
     every step; it is always in `info["gt_reward"]`. The client must offer
     `video_session(prompt, n, stride, **options)` (`RewardClient` does); the server needs
-    `tadpole serve --video-scorer ...`. Episode e is streamed with seed `frame_seed(seed, 0, e, 0)`.
+    `tadpole serve --video-scorer ...`. Episode e is streamed with seed `video_seed(seed, 0, e)`.
 
     `alignment="reset"` (the authors' windows, the default) streams the reset frame o_0 first,
     at `reset()`, so the first window is o_0 .. o_{n-1}; `"step"` starts at the frame after
@@ -453,7 +443,7 @@ class TadpoleVideoReward(gym.Wrapper):
             self.settings.prompt,
             self.n,
             self.stride,
-            seed=frame_seed(self.settings.seed, 0, self.episode, 0),
+            seed=video_seed(self.settings.seed, 0, self.episode),
             **self.session_options,
         )
         if self.alignment == "reset":  # o_0 opens the first window

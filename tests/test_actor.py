@@ -26,6 +26,7 @@ rendering.ensure_gl_backend()  # before anything imports mujoco
 from tadpole.actor import process  # noqa: E402
 from tadpole.actor.config import ActorConfig  # noqa: E402
 from tadpole.actor.envs import make_env  # noqa: E402
+from tadpole.common import seeds  # noqa: E402
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode  # noqa: E402
 from tadpole.protos import learner_pb2, learner_pb2_grpc  # noqa: E402
 from tadpole.server.mock import MockScorer  # noqa: E402
@@ -216,14 +217,15 @@ def replay(episodes: list[Episode], cfg: ActorConfig) -> None:
     and gt rewards must match, and the rewards must be the mock scorer's for the re-rendered
     frames with the actor's per-frame seeds (what the reward server returns for them)."""
     scorer = MockScorer()
+    assert len({ep.seed for ep in episodes}) == len(episodes)  # each episode its own reset seed
     for index in range(cfg.num_envs):
-        mine = sorted((e for e in episodes if e.env_index == index), key=lambda e: e.episode)
-        seed = process.env_seed(cfg.seed, cfg.actor_id, index)
-        env = make_env(TASK, seed=seed, render_size=64, render_quality="fast")
+        # newest first, on an env built with another seed: Episode.seed alone reproduces each
+        mine = sorted((e for e in episodes if e.env_index == index), key=lambda e: -e.episode)
+        env = make_env(TASK, seed=12345, render_size=64, render_quality="fast")
         try:
-            for k, ep in enumerate(mine):
-                assert ep.seed == seed
-                obs, _ = env.reset(seed=seed if k == 0 else None)
+            for ep in mine:
+                assert ep.seed == seeds.reset_seed(cfg.seed, cfg.actor_id, ep.episode)
+                obs, _ = env.reset(seed=ep.seed)
                 np.testing.assert_array_equal(obs, ep.obs[0])
                 frames, gt = [], []
                 for t, action in enumerate(ep.action):
@@ -231,15 +233,15 @@ def replay(episodes: list[Episode], cfg: ActorConfig) -> None:
                     np.testing.assert_array_equal(obs, ep.obs[t + 1])
                     frames.append(env.render())
                     gt.append(info["gt_reward"])
-                seeds = [
-                    process.reward_seed(cfg.seed, cfg.actor_id, ep.episode, t, 0)
+                frame_seeds = [
+                    seeds.frame_seed(cfg.seed, cfg.actor_id, ep.episode, t, 0)
                     for t in range(ep.steps)
                 ]
-                episode_t = process.timestep_seed(cfg.seed, cfg.actor_id, ep.episode)
+                episode_t = seeds.timestep_seed(cfg.seed, cfg.actor_id, ep.episode)
                 job = ScoreJob(
                     np.stack(frames),
                     ep.prompt,
-                    np.array(seeds, np.uint64),
+                    np.array(frame_seeds, np.uint64),
                     timestep_seeds=(  # the actor's default: one noise level t per episode
                         np.full(ep.steps, episode_t, np.uint64)
                         if cfg.noise_level == "episode"
@@ -259,10 +261,10 @@ def replay(episodes: list[Episode], cfg: ActorConfig) -> None:
 
 
 def test_seeds_are_stable_distinct_and_in_range():
-    a = process.reward_seed(1, "actor-0", 5, 7, 0)
-    assert a == process.reward_seed(1, "actor-0", 5, 7, 0)
+    a = seeds.frame_seed(1, "actor-0", 5, 7, 0)
+    assert a == seeds.frame_seed(1, "actor-0", 5, 7, 0)
     others = {
-        process.reward_seed(*args)
+        seeds.frame_seed(*args)
         for args in [
             (2, "actor-0", 5, 7, 0),
             (1, "actor-1", 5, 7, 0),
@@ -273,7 +275,7 @@ def test_seeds_are_stable_distinct_and_in_range():
     }
     assert a not in others and len(others) == 5
     assert all(0 <= s < 2**63 for s in others | {a})
-    assert 0 <= process.env_seed(0, "actor-0", 3) < 2**31
+    assert 0 <= seeds.env_seed(0, "actor-0", 3) < 2**31
 
 
 def test_config_refuses_bad_settings_and_builds_from_flags():
@@ -431,9 +433,7 @@ def test_eval_request_runs_a_deterministic_round_and_writes_a_readable_video(
     # the video shows env 0's episode: compare with a replay's frames (H.264 is lossy)
     env = make_env(TASK, seed=evals[0].seed, render_size=64, render_quality="fast")
     try:
-        obs, _ = env.reset(seed=evals[0].seed)
-        for _ in range(evals[0].episode // cfg.num_envs):  # env 0's earlier episodes
-            obs, _ = env.reset()
+        obs, _ = env.reset(seed=evals[0].seed)  # the episode's own reset seed
         np.testing.assert_array_equal(obs, evals[0].obs[0])
         expected = [env.render()]
         for action in evals[0].action:
@@ -548,14 +548,11 @@ def test_sigterm_stops_a_real_actor_process_cleanly(reward, learner, tmp_path):
 # --- Video-TADPoLe: one streaming session per env episode ---------------------------------------
 
 
-def rerender(ep: Episode, cfg: ActorConfig, previous: int) -> np.ndarray:
-    """The (T, H, W, 3) frames an episode's actions render on a fresh env with its seed
-    (after `previous` earlier episodes of the same env)."""
+def rerender(ep: Episode, cfg: ActorConfig) -> np.ndarray:
+    """The (T, H, W, 3) frames an episode's actions render on a fresh env reset with its seed."""
     env = make_env(TASK, seed=ep.seed, render_size=64, render_quality="fast")
     try:
-        obs, _ = env.reset(seed=ep.seed)
-        for _ in range(previous):
-            obs, _ = env.reset()
+        obs, _ = env.reset(seed=ep.seed)  # each episode its own reset seed
         np.testing.assert_array_equal(obs, ep.obs[0])
         frames = [env.render()] if cfg.video_alignment == "reset" else []  # o_0
         for action in ep.action:
@@ -579,8 +576,8 @@ def assert_video_rewards_are_offline_clips(episodes, cfg: ActorConfig, address: 
         options["alignment"] = cfg.video_alignment
     with RewardClient(address) as client:
         for ep in episodes:
-            frames = rerender(ep, cfg, ep.episode // cfg.num_envs)
-            seed = process.video_seed(cfg.seed, cfg.actor_id, ep.episode)
+            frames = rerender(ep, cfg)
+            seed = seeds.video_seed(cfg.seed, cfg.actor_id, ep.episode)
             clip = client.score_clip(frames, ep.prompt, n, stride, seed=seed, **options)
             offline = clip.rewards if options or cfg.video_alignment == "step" else clip.rewards[1:]
             np.testing.assert_allclose(ep.text_reward, offline, rtol=1e-6)

@@ -74,7 +74,7 @@ def check_exactly_once(run_dir: Path) -> list:
 def check_rewards_are_the_servers(ep) -> None:
     """Replay the episode in MuJoCo, re-render it, and score it: the stored rewards match."""
     from tadpole.actor.envs import make_env
-    from tadpole.actor.process import reward_seed, timestep_seed
+    from tadpole.common.seeds import frame_seed, timestep_seed
     from tadpole.job.plan import default_action_repeat
     from tadpole.server.mock import MockScorer
     from tadpole.server.scorer import ScoreJob
@@ -93,7 +93,7 @@ def check_rewards_are_the_servers(ep) -> None:
         frames.append(env.render_views()[0])
     env.close()
     seeds = np.array(
-        [reward_seed(0, ep.actor_id, ep.episode, t, 0) for t in range(ep.steps)],  # actor-0: seed 0
+        [frame_seed(0, ep.actor_id, ep.episode, t, 0) for t in range(ep.steps)],  # actor-0: seed 0
         np.uint64,
     )
     episode_t = np.full(ep.steps, timestep_seed(0, ep.actor_id, ep.episode), np.uint64)

@@ -49,9 +49,7 @@ def rerender(ep) -> np.ndarray:
         action_repeat=default_action_repeat(TASK),
     )
     try:
-        obs, _ = env.reset(seed=ep.seed)
-        for _ in range(ep.episode):  # one env per actor: env 0 ran each earlier episode
-            obs, _ = env.reset()
+        obs, _ = env.reset(seed=ep.seed)  # each episode its own reset seed
         np.testing.assert_allclose(obs, ep.obs[0], rtol=1e-6)
         frames = [env.render_views()[0]]
         for action in ep.action:
@@ -66,8 +64,8 @@ def rerender(ep) -> np.ndarray:
 def test_video_run_delivers_every_episode_once_with_the_offline_clip_rewards(tmp_path, serve):
     from test_e2e import check_exactly_once
 
-    from tadpole.actor.process import video_seed
     from tadpole.client import RewardClient
+    from tadpole.common.seeds import video_seed
     from tadpole.protos import video_pb2
 
     run_dir = tmp_path / "run"

@@ -24,7 +24,8 @@ import gymnasium as gym  # noqa: E402
 
 from tadpole.client import RewardClient  # noqa: E402
 from tadpole.common.scoring import InProcessScorer  # noqa: E402
-from tadpole.gym import frame_seed, prepare_frame, timestep_seed  # noqa: E402
+from tadpole.common.seeds import frame_seed, timestep_seed, video_seed  # noqa: E402
+from tadpole.gym import prepare_frame  # noqa: E402
 from tadpole.protos import video_pb2  # noqa: E402
 from tadpole.server.mock import MockScorer  # noqa: E402
 from tadpole.server.scorer import ScoreJob  # noqa: E402
@@ -395,7 +396,7 @@ def test_video_wrapper_streams_each_frame_once_and_delivers_every_steps_reward(s
         assert truncated and len(rewards) == steps
         per_step = info["text_rewards"]
         clip = client.score_clip(
-            np.stack(frames), PROMPT, n, stride, seed=frame_seed(0, 0, 0, 0), **RESET
+            np.stack(frames), PROMPT, n, stride, seed=video_seed(0, 0, 0), **RESET
         )
         offline = clip.rewards if RESET else clip.rewards[1:]  # see RESET
         np.testing.assert_allclose(per_step, offline, rtol=1e-6)

@@ -182,7 +182,7 @@ def _run_actor(tmp_path, scorer: _Recorder, **overrides) -> list:
 
 
 def test_the_actor_scores_each_episode_at_one_t_and_per_frame_as_an_option(tmp_path) -> None:
-    from tadpole.actor.process import timestep_seed
+    from tadpole.common.seeds import timestep_seed
 
     scorer = _Recorder()
     episodes = _run_actor(tmp_path, scorer)
@@ -216,3 +216,74 @@ def test_a_retried_step_gets_identical_rewards_with_one_t_per_episode(tmp_path) 
     for a, b in zip(calm, retried, strict=True):
         np.testing.assert_array_equal(a.text_reward, b.text_reward)
         np.testing.assert_array_equal(a.action, b.action)
+
+
+# --- video: one t per episode for every window (the authors'), per window as the option ------
+
+
+class _VideoRecorder:
+    """A MockVideoScorer that records the noise level of every window it scores."""
+
+    def __init__(self) -> None:
+        from tadpole.server.video import MockVideoScorer
+
+        self.inner = MockVideoScorer()
+        self.window_t: list[int] = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def score(self, jobs):
+        terms = self.inner.score(jobs)
+        for j, t in zip(jobs, terms, strict=True):
+            self.window_t += t.timesteps.reshape(j.windows, j.window)[:, 0].tolist()
+        return terms
+
+
+@pytest.mark.parametrize("path", ["stream", "clip"])
+def test_every_window_of_a_video_episode_shares_one_t_and_episodes_differ(path) -> None:
+    """Streamed (VideoSession) and offline (ScoreClip) over real gRPC: by default each
+    episode's windows all have one t, the session's; the next episode draws another; and
+    noise_level="window" draws t per window."""
+    from concurrent import futures
+
+    from tadpole.common.seeds import session_timestep_seed, video_seed
+    from tadpole.server.video_service import ServeConfig, VideoCore, add_video_service
+    from tadpole.video_client import VideoSession, score_clip
+
+    recorder = _VideoRecorder()
+    core = VideoCore(recorder, ServeConfig(max_delay_ms=1.0))  # type: ignore[arg-type]
+    server = grpc.server(futures.ThreadPoolExecutor(8))
+    add_video_service(server, lambda: core)
+    address = f"127.0.0.1:{server.add_insecure_port('127.0.0.1:0')}"
+    server.start()
+    frames = np.random.default_rng(1).integers(0, 256, (12, 32, 32, 3), dtype=np.uint8)
+
+    def windows_t(seed: int, **options) -> list[int]:
+        recorder.window_t = []
+        if path == "clip":
+            score_clip(address, frames, PROMPT, 4, 2, seed=seed, **options)
+        else:
+            with VideoSession(address, PROMPT, 4, 2, seed=seed, **options) as session:
+                for frame in frames:
+                    session.send(frame)
+                session.end()
+        return list(recorder.window_t)
+
+    try:
+        per_episode = [windows_t(video_seed(3, "actor-0", e)) for e in range(4)]
+        for e, ts in enumerate(per_episode):
+            assert len(ts) == 5  # windows ending at frames 4, 6, 8, 10 and 12
+            expected = int(draw_timesteps(session_timestep_seed(video_seed(3, "actor-0", e)),
+                                          (500, 600), 1)[0])  # fmt: skip
+            assert set(ts) == {expected}  # one t, the session's
+        assert len({ts[0] for ts in per_episode}) > 1  # the next episode gets another
+        explicit = windows_t(video_seed(3, "actor-0", 0), noise_level="episode")
+        assert explicit == per_episode[0]
+        per_window = windows_t(video_seed(3, "actor-0", 0), noise_level="window")
+        assert len(set(per_window)) > 1  # the option: t per window
+        with pytest.raises(grpc.RpcError, match="noise_level must be one of episode, window"):
+            windows_t(1, noise_level="frame")
+    finally:
+        server.stop(0).wait()
+        core.close_all()

@@ -11,6 +11,7 @@ import grpc
 import numpy as np
 import pytest
 
+from tadpole.common.seeds import latent_seed, latent_seeds, session_timestep_seed, window_seed
 from tadpole.protos import video_pb2, video_pb2_grpc
 from tadpole.server.reward import combine
 from tadpole.server.scorer import NOISE_RANGE_VIDEO
@@ -20,12 +21,9 @@ from tadpole.server.video import (
     VideoDiffusionScorer,
     VideoJob,
     WindowJob,
-    frame_seed,
-    frame_seeds,
     make_tiny_video_model,
     score_clips,
     score_episode,
-    window_seed,
 )
 from tadpole.server.video_service import (
     ServeConfig,
@@ -124,7 +122,7 @@ def test_base_pipeline_plus_motion_adapter_is_the_same_model(
     )
     whole = video_scorer
     frames = episode(4)
-    job = VideoJob(frames, frame_seeds(3, 0, 4), PROMPT, 11)
+    job = VideoJob(frames, latent_seeds(3, 0, 4), PROMPT, 11)
     a, b = score_clips(joined, [job])[0], score_clips(whole, [job])[0]
     np.testing.assert_array_equal(a.reward, b.reward)
     with pytest.raises(ValueError, match="already an AnimateDiff pipeline"):
@@ -134,7 +132,7 @@ def test_base_pipeline_plus_motion_adapter_is_the_same_model(
 def test_a_window_is_scored_as_a_video_with_one_noise_level(video_scorer):
     """Frames of a window see each other (motion modules), and share one noise level."""
     frames = episode(4)
-    job = VideoJob(frames, frame_seeds(1, 0, 4), PROMPT, 5)
+    job = VideoJob(frames, latent_seeds(1, 0, 4), PROMPT, 5)
     terms = score_clips(video_scorer, [job])[0]
     assert terms.align.shape == (4,) and np.all(terms.align >= 0)
     assert len(set(terms.timesteps.tolist())) == 1
@@ -157,7 +155,7 @@ def combine_np(align, rec):
 def test_windows_batched_together_equal_windows_alone(video_scorer):
     """Windows of mixed lengths and prompts in one call: nobody's terms change."""
     frames = episode(8)
-    latents = video_scorer.encode([EncodeJob(frames, frame_seeds(2, 0, 8))])[0]
+    latents = video_scorer.encode([EncodeJob(frames, latent_seeds(2, 0, 8))])[0]
     jobs = [
         WindowJob(latents[0:4], PROMPT, 1),
         WindowJob(latents[2:6], "a dog walking", 2),
@@ -188,7 +186,11 @@ def test_n1_reduces_to_per_frame_scoring(video_scorer):
     windowed = score_episode(video_scorer, frames, PROMPT, 1, 1, seed=seed)
     for k in range(3):
         job = VideoJob(
-            frames[k : k + 1], frame_seeds(seed, k, k + 1), PROMPT, window_seed(seed, k + 1)
+            frames[k : k + 1],
+            latent_seeds(seed, k, k + 1),
+            PROMPT,
+            window_seed(seed, k + 1),
+            timestep_seeds=np.array([session_timestep_seed(seed)], np.uint64),  # t per episode
         )
         one = score_clips(video_scorer, [job])[0]
         assert windowed.rewards[k] == pytest.approx(float(one.reward[0]), abs=1e-5)
@@ -494,9 +496,9 @@ def test_not_ready_is_unavailable():
 
 
 def test_frame_seeds_are_per_frame_and_per_window():
-    assert frame_seed(1, 0) != frame_seed(1, 1) != frame_seed(2, 1)
-    assert window_seed(1, 4) != frame_seed(1, 4)
-    assert frame_seeds(1, 2, 5).tolist() == [frame_seed(1, k) for k in (2, 3, 4)]
+    assert latent_seed(1, 0) != latent_seed(1, 1) != latent_seed(2, 1)
+    assert window_seed(1, 4) != latent_seed(1, 4)
+    assert latent_seeds(1, 2, 5).tolist() == [latent_seed(1, k) for k in (2, 3, 4)]
 
 
 # -- every reward variant, noise samples and the authors' alignment, through one core ----------
@@ -556,7 +558,7 @@ def test_contrastive_windows_on_the_tiny_video_model_follow_the_math(video_score
     """The tiny AnimateDiff model scores a contrastive window with its negative branch, batched
     with a paper window, each as alone; a negative equal to the prompt gives zero reward."""
     frames = episode(8)
-    latents = video_scorer.encode([EncodeJob(frames, frame_seeds(2, 0, 8))])[0]
+    latents = video_scorer.encode([EncodeJob(frames, latent_seeds(2, 0, 8))])[0]
     contrastive = WindowJob(
         latents[0:4], PROMPT, 1, variant="contrastive", negative_prompt="a dog", noise_samples=2
     )

@@ -126,7 +126,8 @@ def test_tadpole_video_reward_through_a_token_and_tls_client(secure, cert):
     """The Gymnasium video wrapper on a client with a token over TLS: every step's reward,
     equal to scoring the same frames offline."""
     gym = pytest.importorskip("gymnasium")
-    from tadpole.gym import TadpoleVideoReward, frame_seed
+    from tadpole.common.seeds import video_seed
+    from tadpole.gym import TadpoleVideoReward
 
     frames = clip(6)
 
@@ -157,7 +158,7 @@ def test_tadpole_video_reward_through_a_token_and_tls_client(secure, cert):
             _, reward, _, truncated, info = env.step(0)
             total += float(reward)
         assert truncated
-        offline = client.score_clip(frames, PROMPT, 4, 1, seed=frame_seed(5, 0, 0, 0), **RESET)
+        offline = client.score_clip(frames, PROMPT, 4, 1, seed=video_seed(5, 0, 0), **RESET)
         env.close()
     expected = offline.rewards if RESET else offline.rewards[1:]  # see RESET
     np.testing.assert_allclose(info["text_rewards"], expected, rtol=1e-6)

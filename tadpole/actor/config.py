@@ -73,7 +73,8 @@ class ActorConfig:
         default="episode",
         metadata={
             "help": "episode: one noise level t per episode, fresh source noise per frame (the "
-            "authors' draw); frame: t drawn per frame from the frame's seed"
+            "authors' draw); frame: t drawn per frame from the frame's seed (per window with "
+            "--video)"
         },
     )
     noise_range: tuple[int, int] | None = field(

@@ -11,7 +11,6 @@ server's reason: a deterministic failure would repeat forever with the same seed
 
 from __future__ import annotations
 
-import hashlib
 import random
 import sys
 import threading
@@ -53,35 +52,6 @@ class ActorError(RuntimeError):
 def say(message: str, *, err: bool = False) -> None:
     """One line for the person running the actor (progress on stdout, problems on stderr)."""
     print(f"tadpole actor: {message}", file=sys.stderr if err else sys.stdout, flush=True)
-
-
-# --- seeds ------------------------------------------------------------------------------------
-
-
-def _hash_seed(*parts: object, bits: int) -> int:
-    """A stable `bits`-bit integer from `parts` (the same in every process and platform)."""
-    digest = hashlib.blake2b("/".join(map(str, parts)).encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") >> (64 - bits)
-
-
-def reward_seed(seed: int, actor_id: str, episode: int, step: int, view: int) -> int:
-    """The reward server's noise seed for one frame: fixed by its place in the actor's data."""
-    return _hash_seed("reward", seed, actor_id, episode, step, view, bits=63)
-
-
-def timestep_seed(seed: int, actor_id: str, episode: int) -> int:
-    """The seed of an episode's noise level t: every frame of the episode is scored at one t."""
-    return _hash_seed("timestep", seed, actor_id, episode, bits=63)
-
-
-def video_seed(seed: int, actor_id: str, episode: int) -> int:
-    """The seed of an episode's Video-TADPoLe session (every window's noise level and noise)."""
-    return _hash_seed("video", seed, actor_id, episode, bits=63)
-
-
-def env_seed(seed: int, actor_id: str, env_index: int) -> int:
-    """The seed env `env_index` of this actor is built and first reset with."""
-    return _hash_seed("env", seed, actor_id, env_index, bits=31)
 
 
 # --- retries ----------------------------------------------------------------------------------
@@ -461,6 +431,9 @@ class VideoLink:
         self.stride = stride
         self.alignment = alignment
         """"reset": o_0 is sent first (the authors' windows); "step": the frame after step 0."""
+        self.noise_level = "window" if config.noise_level == "frame" else "episode"
+        """The session's draw of t: one per episode (the authors'), or per window (--noise-level
+        frame)."""
 
     @property
     def failures(self) -> int:
@@ -470,6 +443,8 @@ class VideoLink:
     def open(self, seed: int, length: int) -> Any:
         """A new session for one episode of at most `length` steps."""
         options = {"alignment": self.alignment} if _has_alignment() else {}
+        if self.noise_level == "window":  # the server's default is one t per episode
+            options["noise_level"] = "window"
         return self._client.video_session(
             self.prompt, self.window, self.stride, seed=seed, **options
         )

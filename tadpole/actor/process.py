@@ -56,18 +56,15 @@ from tadpole.actor.links import (
     Stopped,
     VideoEpisode,
     VideoLink,
-    env_seed,
     reward_client,
-    reward_seed,
     say,
-    timestep_seed,
-    video_seed,
     wait_future,
 )
 from tadpole.actor.sinks import ActorStats, EpisodeFile, Outbox, read_episodes
 from tadpole.common.auth import TOKEN_ENV
 from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
+from tadpole.common.seeds import env_seed, frame_seed, reset_seed, timestep_seed, video_seed
 from tadpole.config import add_arguments, from_args
 from tadpole.protos import learner_pb2
 
@@ -77,13 +74,9 @@ __all__ = [
     "Backoff",
     "Stopped",
     "build_parser",
-    "env_seed",
     "main",
     "read_episodes",
-    "reward_seed",
     "run",
-    "timestep_seed",
-    "video_seed",
 ]
 
 
@@ -163,9 +156,6 @@ class Actor:
         self.episode_steps = min(env.max_episode_steps, config.max_steps or env.max_episode_steps)
         self.prompt = config.prompt or env.default_prompt
         self.next_episode = config.first_episode
-        self._reset_seeds: list[int | None] = [
-            env_seed(config.seed, config.actor_id, i) for i in range(len(self.envs))
-        ]
         self._done = threading.Event()
         self.scorer: RewardScorer | VideoLink | None = None  # while running
         self.link: LearnerLink | None = None  # while running, unless --learner none
@@ -305,9 +295,9 @@ class Actor:
             self.stats.paused_s += time.monotonic() - started
         say(f"resumed after {time.monotonic() - started:.1f} s paused", err=True)
 
-    def _reset(self, i: int) -> np.ndarray:
-        """Starts env i's next episode (its first reset uses the env's seed)."""
-        seed, self._reset_seeds[i] = self._reset_seeds[i], None
+    def _reset(self, i: int, episode: int) -> np.ndarray:
+        """Starts `episode` in env i, reset with the episode's own seed (its `Episode.seed`)."""
+        seed = reset_seed(self.config.seed, self.config.actor_id, episode)
         obs, _ = self.envs[i].reset(seed=seed)
         return obs
 
@@ -321,7 +311,9 @@ class Actor:
         stop: threading.Event,
     ) -> tuple[list[_Trace], list[np.ndarray]]:
         """Runs one episode in each of the first n envs, in lockstep; Stopped drops it whole."""
-        traces = [_Trace(self.next_episode + i, [self._reset(i)]) for i in range(n)]
+        traces = [
+            _Trace(self.next_episode + i, [self._reset(i, self.next_episode + i)]) for i in range(n)
+        ]
         self.next_episode += n
         if isinstance(scorer, VideoLink):
             for i, t in enumerate(traces):
@@ -381,7 +373,7 @@ class Actor:
             else:
                 batch = np.concatenate(views)  # (A * V, H, W, 3)
                 seeds = [
-                    reward_seed(self.config.seed, self.config.actor_id, traces[i].episode, step, v)
+                    frame_seed(self.config.seed, self.config.actor_id, traces[i].episode, step, v)
                     for i in active
                     for v in range(self.views)
                 ]
@@ -461,7 +453,7 @@ class Actor:
             success=np.asarray(trace.success, np.bool_),
             view_rewards=view_rewards,
             eval=evaluate,
-            seed=env_seed(self.config.seed, self.config.actor_id, env_index),
+            seed=reset_seed(self.config.seed, self.config.actor_id, trace.episode),
             env_index=env_index,
             extra={
                 "random_steps": float(trace.random_steps),

@@ -9,10 +9,13 @@ FrozenDiffusion`, `tadpole.server.scorer.ScoreJob`) with a motion UNet: a window
 Encoding and scoring are separate steps, so a streaming session encodes each frame once and
 scores windows from its cached latents.
 
-Seeds. Everything random comes from a session seed: frame k's VAE sample from
-`frame_seed(seed, k)`, and the window [start, stop)'s noise level and source noise from
-`window_seed(seed, stop)`. So streamed scoring, offline scoring of a recorded clip and a naive
-re-encode of every window all give the same terms, whatever they are batched with.
+Seeds. Everything random comes from a session seed (`tadpole.common.seeds`): frame k's VAE
+sample from `latent_seed(seed, k)`, the window [start, stop)'s source noise from
+`window_seed(seed, stop)`, and the noise level t of every window from one
+`session_timestep_seed(seed)` (noise_level "episode", the authors' draw: one t per episode), or
+from each window's own seed (noise_level "window"). So streamed scoring, offline scoring of a
+recorded clip and a naive re-encode of every window all give the same terms, whatever they are
+batched with.
 
 Two scorers fit `VideoScorer`: `VideoDiffusionScorer` (diffusers AnimateDiff: an SD 1.5-class
 pipeline plus a MotionAdapter, DDIM with linear betas) and `MockVideoScorer` (the one mock,
@@ -34,6 +37,7 @@ import torch
 from tadpole.common.defaults import MOTION_ADAPTER as MOTION_ADAPTER
 from tadpole.common.defaults import UNCOND_PROMPT_VIDEO as UNCOND_PROMPT_VIDEO
 from tadpole.common.defaults import VIDEO_BASE_MODEL as VIDEO_BASE_MODEL
+from tadpole.common.seeds import latent_seeds, window_seed, window_timestep_seed
 from tadpole.server.diffusion import ClipTextEncoder, FrozenDiffusion
 from tadpole.server.mock import MockVideoScorer as MockVideoScorer
 from tadpole.server.models import (
@@ -45,33 +49,6 @@ from tadpole.server.reward import DEFAULT_VARIANT, W_ALIGN, W_REC, RewardVariant
 from tadpole.server.scorer import NOISE_RANGE_VIDEO, FrameTerms, ScoreJob, VideoScorer
 from tadpole.server.scorer import EncodeJob as EncodeJob
 from tadpole.server.windows import Alignment, SlidingWindowReward, Window, window_schedule
-
-_FRAME_STREAM, _WINDOW_STREAM = 0, 1  # seed-derivation tags
-
-
-# -- seeds and draws ---------------------------------------------------------------------------
-
-
-def _derive(seed: int, stream: int, index: int) -> int:
-    """A 64-bit seed for (session seed, stream, index), the same on every platform."""
-    state = np.random.SeedSequence([int(seed), stream, int(index)]).generate_state(2, np.uint32)
-    return int(state[0]) | (int(state[1]) << 32)
-
-
-def frame_seed(seed: int, k: int) -> int:
-    """Seed of frame k's VAE posterior sample, from the session seed."""
-    return _derive(seed, _FRAME_STREAM, k)
-
-
-def window_seed(seed: int, stop: int) -> int:
-    """Seed of the window that ends before frame `stop`: its noise level and source noise."""
-    return _derive(seed, _WINDOW_STREAM, stop)
-
-
-def frame_seeds(seed: int, start: int, stop: int) -> np.ndarray:
-    """(stop - start,) uint64 VAE seeds of frames start .. stop - 1."""
-    return np.array([frame_seed(seed, k) for k in range(start, stop)], dtype=np.uint64)
-
 
 # -- jobs ------------------------------------------------------------------------------------
 
@@ -198,6 +175,7 @@ def score_episode(
     variant: RewardVariant = DEFAULT_VARIANT,
     negative_prompt: str | None = None,
     alignment: Alignment = "step",
+    noise_level: str = "episode",
     reencode: bool = False,
     max_windows_per_call: int = 64,
     encode_chunk: int = 32,
@@ -207,17 +185,20 @@ def score_episode(
     The same seed and parameters give what a streaming session with them gives. `alignment`
     "reset" takes the reset frame o_0 first (F = T + 1 frames for T steps); the default,
     "step", is what a stream that names no alignment gets. Each frame is encoded once, unless
-    `reencode` (the naive path: every window's frames are encoded afresh).
+    `reencode` (the naive path: every window's frames are encoded afresh). `noise_level`
+    "episode" scores every window at one t (the session's), "window" draws t per window.
     """
     t_len = int(frames.shape[0])
     if t_len < 1:
         raise ValueError("an episode needs at least one frame")
     if n > scorer.max_window:
         raise ValueError(f"window size n={n} exceeds this model's limit of {scorer.max_window}")
+    t_seed = window_timestep_seed(seed, noise_level)
     params = {
         "noise_samples": noise_samples,
         "variant": variant,
         "negative_prompt": negative_prompt,
+        "timestep_seeds": None if t_seed is None else np.array([t_seed], np.uint64),
     }
     windows = window_schedule(t_len, n, stride)
     latents = None
@@ -225,7 +206,7 @@ def score_episode(
         starts = range(0, t_len, encode_chunk)
         chunks = [
             EncodeJob(
-                frames[i : i + encode_chunk], frame_seeds(seed, i, min(t_len, i + encode_chunk))
+                frames[i : i + encode_chunk], latent_seeds(seed, i, min(t_len, i + encode_chunk))
             )
             for i in starts
         ]
@@ -233,7 +214,7 @@ def score_episode(
     jobs = [
         VideoJob(
             frames[w.start : w.stop],
-            frame_seeds(seed, w.start, w.stop),
+            latent_seeds(seed, w.start, w.stop),
             prompt,
             window_seed(seed, w.stop),
             noise_range,

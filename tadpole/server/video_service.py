@@ -32,6 +32,7 @@ import grpc
 import numpy as np
 import torch
 
+from tadpole.common.seeds import VIDEO_NOISE_LEVELS, latent_seed, window_seed, window_timestep_seed
 from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
 from tadpole.common.status import SessionLimit as SessionLimit
 from tadpole.common.status import abort, deadline_of
@@ -53,9 +54,7 @@ from tadpole.server.video import (
     EncodeJob,
     VideoScorer,
     WindowJob,
-    frame_seed,
     score_episode,
-    window_seed,
 )
 from tadpole.server.windows import ALIGNMENTS, Alignment, SlidingWindowReward, Window
 from tadpole.wire import WireError, decode_frames
@@ -111,6 +110,8 @@ class SessionParams:
     negative_prompt: str | None = None
     alignment: Alignment = "step"
     """Which frame is which step (`tadpole.server.windows`); "step" when a start names none."""
+    noise_level: str = "episode"
+    """One t for every window (the authors' draw) or "window" (one per window)."""
 
     @property
     def reward(self) -> dict[str, Any]:
@@ -306,13 +307,14 @@ class VideoCore:
         seed: int | None,
         episode_length: int,
         alignment: str | None = None,
+        noise_level: str | None = None,
         **values: Any,
     ) -> SessionParams:
         """Plain start values -> SessionParams, or InvalidRequest saying why not.
 
         `values` are the reward parameters (`reward_values` of the message), validated as for
         images by `parse_reward_params`, against the video defaults; `alignment` None or ""
-        is "step" (what older clients send).
+        is "step" (what older clients send); `noise_level` None or "" is "episode".
         """
         check_prompt("prompt", prompt, self.limits)
         limits, defaults, steps = self.limits, self.defaults, self.scorer.info.num_train_timesteps
@@ -323,6 +325,11 @@ class VideoCore:
         if aligned not in ALIGNMENTS:
             raise InvalidRequest(
                 f"alignment must be one of {', '.join(ALIGNMENTS)}; got {aligned!r}"
+            )
+        level = noise_level or "episode"
+        if level not in VIDEO_NOISE_LEVELS:
+            raise InvalidRequest(
+                f"noise_level must be one of {', '.join(VIDEO_NOISE_LEVELS)}; got {level!r}"
             )
         if not 1 <= window <= self.max_window:
             raise InvalidRequest(f"window n must be in [1, {self.max_window}], got {window}")
@@ -343,6 +350,7 @@ class VideoCore:
             seed=int(seed) if seed is not None else secrets.randbits(64),
             episode_length=int(episode_length) or None,
             alignment=aligned,  # type: ignore[arg-type]  # checked above
+            noise_level=level,
             **asdict(reward),
         )
 
@@ -394,7 +402,7 @@ class VideoCore:
         self.stats.add("frames_received", 1)
         k = session.agg.frames
         scorer = _BatchedScorer(self, deadline)
-        seeds = np.array([frame_seed(session.params.seed, k)], dtype=np.uint64)
+        seeds = np.array([latent_seed(session.params.seed, k)], dtype=np.uint64)
         session.latents.append(scorer.encode([EncodeJob(frame, seeds)])[0][0])
         self._score(session, session.agg.add_frame(), scorer)
         self.sessions.touch(session)
@@ -413,10 +421,14 @@ class VideoCore:
     def _score(self, session: VideoSession, windows: list[Window], scorer: _BatchedScorer) -> None:
         """Score windows of the session's cached latents (the newest ones) into its aggregator."""
         p = session.params
+        t_seed = window_timestep_seed(p.seed, p.noise_level)
+        t_seeds = None if t_seed is None else np.array([t_seed], np.uint64)
         for w in windows:
             cached = list(session.latents)[-w.length :]
             latents = torch.stack(cached)  # (length, C, h, w)
-            job = WindowJob(latents, p.prompt, window_seed(p.seed, w.stop), **p.reward)
+            job = WindowJob(
+                latents, p.prompt, window_seed(p.seed, w.stop), **p.reward, timestep_seeds=t_seeds
+            )
             terms = scorer.score([job])[0]
             session.agg.add_terms(w, terms.align, terms.rec, terms.rec_negative)
 
@@ -434,6 +446,7 @@ class VideoCore:
             params.seed,
             **params.reward,
             alignment=params.alignment,
+            noise_level=params.noise_level,
             encode_chunk=self.config.video_encode_batch,
         )
 
@@ -708,6 +721,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 seed=_opt(start, "seed"),
                 episode_length=start.episode_length,
                 alignment=start.alignment,
+                noise_level=start.noise_level,
                 **reward_values(start),
             )
         except InvalidRequest as e:
@@ -769,6 +783,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 seed=_opt(request, "seed"),
                 episode_length=0,
                 alignment=request.alignment,
+                noise_level=request.noise_level,
                 **reward_values(request),
             )
         except WireError as e:
@@ -799,6 +814,7 @@ def _started(p: SessionParams) -> video_pb2.VideoStarted:
             negative_prompt=p.negative_prompt or "",
         ),
         alignment=p.alignment,
+        noise_level=p.noise_level,
     )
 
 
