@@ -6,12 +6,22 @@ arrays are raw little-endian bytes with a dtype name and a shape. Decoding check
 type, dtype, shape and size against the schema below and never builds arbitrary objects:
 bytes that do not describe a valid episode raise `EpisodeError` with a one-line reason.
 
+On disk, episodes are records, `MAGIC | u32 length | u32 crc32 | payload` (the payload one
+episode document), in one format for the learner's log and the actor's `--output` file alike:
+`encode_record` writes one, `scan_records` walks a file's records and `read_episodes` is the
+one reader of either file.
+
 numpy and msgpack only, so actors and clients install light.
 """
 
 from __future__ import annotations
 
+import os
+import struct
+import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -197,3 +207,100 @@ def decode_episode(data: bytes, *, max_bytes: int = MAX_EPISODE_BYTES) -> Episod
     ):
         raise EpisodeError("extra must map strings to floats")
     return Episode(**values, extra=extra)
+
+
+# --- records on disk ------------------------------------------------------------------------
+
+MAGIC = b"TPE1"
+RECORD_HEADER = struct.Struct("<4sII")  # magic, payload length, crc32 of the payload
+
+
+class LogCorrupt(EpisodeError):
+    """A file of records whose framing is broken in the middle (no record boundary to resume
+    at): it needs a human."""
+
+
+def encode_record(ep: Episode) -> bytes:
+    """One episode as a checksummed record (what the learner's log and `--output` hold)."""
+    payload = encode_episode(ep)
+    return RECORD_HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
+
+
+@dataclass(frozen=True)
+class Record:
+    """One whole record of a file: its byte range and payload; `damaged` when its checksum
+    fails (the payload is then not to be trusted)."""
+
+    offset: int
+    end: int
+    payload: bytes
+    damaged: bool = False
+
+    def episode(self) -> Episode:
+        """The record's episode, or EpisodeError (damaged, or not a valid document)."""
+        if self.damaged:
+            raise EpisodeError(f"record at byte {self.offset} fails its checksum")
+        return decode_episode(self.payload)
+
+
+class Records:
+    """The whole records of a file, in order (`iter`); `torn_at` is the offset of a torn tail
+    (a record cut short: a crash mid-write, or the writer is still writing it), once read.
+
+    A record whose checksum fails but whose length leads to another record (or to the end of
+    the file) is yielded `damaged`, and reading goes on; a bad record marker raises LogCorrupt.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        self.torn_at: int | None = None
+
+    def __iter__(self) -> Iterator[Record]:
+        self.torn_at = None
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            offset = 0
+            while offset < size:
+                if offset + RECORD_HEADER.size > size:
+                    self.torn_at = offset
+                    return
+                f.seek(offset)
+                magic, length, crc = RECORD_HEADER.unpack(f.read(RECORD_HEADER.size))
+                if magic != MAGIC:
+                    raise LogCorrupt(f"{self.path}: bad record marker at byte {offset}")
+                end = offset + RECORD_HEADER.size + length
+                if end > size:
+                    self.torn_at = offset
+                    return
+                payload = f.read(length)
+                if zlib.crc32(payload) != crc:
+                    if end == size:  # a torn final record (its bytes not all written)
+                        self.torn_at = offset
+                        return
+                    f.seek(end)
+                    if f.read(len(MAGIC)) != MAGIC:
+                        raise LogCorrupt(
+                            f"{self.path}: checksum mismatch in record at byte {offset}, "
+                            "and no record follows it"
+                        )
+                    yield Record(offset, end, payload, damaged=True)
+                else:
+                    yield Record(offset, end, payload)
+                offset = end
+
+
+def read_episodes(path: str | os.PathLike[str], *, torn_ok: bool = False) -> Iterator[Episode]:
+    """The episodes of a record file (the learner's log or an actor's `--output`), in order.
+
+    EpisodeError names a record that is damaged or invalid, and a torn tail unless `torn_ok`
+    (a reader of a file still being written stops before it)."""
+    records = Records(path)
+    for index, record in enumerate(records):
+        try:
+            yield record.episode()
+        except EpisodeError as e:
+            raise EpisodeError(f"{path}: record {index}: {e}") from None
+    if records.torn_at is not None and not torn_ok:
+        raise EpisodeError(
+            f"{path}: the record at byte {records.torn_at} is cut short (a torn write?)"
+        )

@@ -1,36 +1,38 @@
 """The learner's durable episode log: append-only, checksummed, fsynced before acknowledging.
 
-Each record is `MAGIC | u32 length | u32 crc32 | payload`, the payload being one episode's
-msgpack document (`tadpole.common.episodes.encode_episode`). A record is on disk (flushed and
-fsynced) before `append` returns, so an acknowledged episode survives a killed learner.
+The log is a file of episode records (`tadpole.common.episodes.encode_record`, the format an
+actor's `--output` has too). A record is on disk (written and fsynced) before `append`
+returns, so an acknowledged episode survives a killed learner. A write that fails (a full
+disk: ENOSPC) is rolled back to the last good record before the error is raised, so nothing
+of it stays behind to be written again: the actor's retry stores the episode once.
+
 On open, the log is scanned; the writer (the learner, the only one) cuts a torn last record
-(a crash mid-write) off, and any other damage is an error rather than silently lost data.
-Readers open it with `readonly=True`: they never change the file, and a record the writer
-is still writing looks torn to them, so they stop before it. The replay buffer is rebuilt by
-replaying the records in order.
+(a crash mid-write) off. Readers open it with `readonly=True`: they never change the file, and
+a record the writer is still writing looks torn to them, so they stop before it. The replay
+buffer is rebuilt by `replay`, which quarantines a record that is damaged or that the learner
+refuses (`check`): it copies the record to `quarantine/`, says so in one line and goes on.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import struct
 import threading
-import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import BinaryIO
 
-from tadpole.common.episodes import Episode, decode_episode, encode_episode
+from tadpole.common.episodes import (
+    Episode,
+    EpisodeError,
+    LogCorrupt,
+    Record,
+    Records,
+    encode_record,
+)
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"TPE1"
-_HEADER = struct.Struct("<4sII")  # magic, payload length, crc32 of the payload
-
-
-class LogCorrupt(RuntimeError):
-    """A record in the middle of the log fails its checksum: the log needs a human."""
+__all__ = ["EpisodeLog", "LogCorrupt"]
 
 
 class EpisodeLog:
@@ -42,50 +44,37 @@ class EpisodeLog:
         self._fsync = fsync
         self._lock = threading.Lock()
         self._seen: set[tuple[str, int]] = set()
+        self.records = 0  # whole records, invalid ones included
         self.episodes = 0
         self.steps = 0
-        self._file: BinaryIO | None = None
+        self._fd: int | None = None
+        self._end = 0  # the end of the last good record: where the next one goes
         if readonly:
             if not self.path.exists():
                 raise FileNotFoundError(f"no episode log at {self.path}")
             self._scan()
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.touch()
         valid = self._scan()
-        self._file = open(self.path, "ab")  # noqa: SIM115 - held open for the log's life
-        if self._file.tell() != valid:
+        self._fd = os.open(self.path, os.O_WRONLY)
+        if os.fstat(self._fd).st_size != valid:
             log.warning("episode log %s: cutting a torn record at byte %d", self.path, valid)
-            self._file.truncate(valid)
-            self._file.seek(valid)
-
-    def _records(self) -> Iterator[tuple[int, bytes]]:
-        """(end offset, payload) for each whole record; stops at a torn tail."""
-        if not self.path.exists():
-            return
-        size = self.path.stat().st_size
-        with open(self.path, "rb") as f:
-            offset = 0
-            while offset + _HEADER.size <= size:
-                magic, length, crc = _HEADER.unpack(f.read(_HEADER.size))
-                end = offset + _HEADER.size + length
-                if magic != MAGIC:
-                    raise LogCorrupt(f"{self.path}: bad record marker at byte {offset}")
-                if end > size:
-                    return  # torn tail: the learner died mid-write, before acknowledging
-                payload = f.read(length)
-                if zlib.crc32(payload) != crc:
-                    if end == size:
-                        return  # a torn final record
-                    raise LogCorrupt(f"{self.path}: checksum mismatch in record at byte {offset}")
-                yield end, payload
-                offset = end
+            os.ftruncate(self._fd, valid)
+        self._end = valid
 
     def _scan(self) -> int:
+        """Note every whole record's key; the end of the last whole record."""
         valid = 0
-        for end, payload in self._records():
-            ep = decode_episode(payload)
-            self._note(ep)
-            valid = end
+        if not self.path.exists():
+            return 0
+        for record in Records(self.path):
+            self.records += 1
+            valid = record.end
+            try:
+                self._note(record.episode())
+            except EpisodeError:
+                pass  # quarantined by `replay`
         return valid
 
     def _note(self, ep: Episode) -> None:
@@ -97,29 +86,90 @@ class EpisodeLog:
         return key in self._seen
 
     def append(self, ep: Episode) -> bool:
-        """Store `ep` durably; False (and nothing written) when it is already in the log."""
+        """Store `ep` durably; False (and nothing written) when it is already in the log.
+
+        OSError (ENOSPC...) when it cannot be written: the log is then as it was before."""
         with self._lock:
-            if self._file is None:
+            if self._fd is None:
                 raise PermissionError(f"episode log {self.path} is open read-only")
             if (ep.actor_id, ep.episode) in self._seen:
                 return False
-            payload = encode_episode(ep)
-            self._file.write(_HEADER.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload)
-            self._file.flush()
-            if self._fsync:
-                os.fsync(self._file.fileno())
+            record = encode_record(ep)
+            try:
+                written = 0
+                while written < len(record):
+                    written += os.pwrite(self._fd, record[written:], self._end + written)
+                if self._fsync:
+                    os.fsync(self._fd)
+            except OSError:
+                self._roll_back()
+                raise
+            self._end += len(record)
+            self.records += 1
             self._note(ep)
             return True
 
+    def _roll_back(self) -> None:
+        """Cut a failed write off at the last good record (truncating frees, so it works on a
+        full disk too); if even that fails, the log refuses further appends."""
+        assert self._fd is not None
+        try:
+            os.ftruncate(self._fd, self._end)
+        except OSError as e:
+            log.error("episode log %s: cannot roll back a failed write: %s", self.path, e)
+            os.close(self._fd)
+            self._fd = None
+
     def __iter__(self) -> Iterator[Episode]:
-        """Every stored episode, in arrival order."""
-        with self._lock:
-            if self._file is not None:
-                self._file.flush()
-        for _, payload in self._records():
-            yield decode_episode(payload)
+        """Every valid stored episode, in arrival order."""
+        for _, ep in self.replay():
+            yield ep
+
+    def replay(
+        self, check: Callable[[Episode], None] | None = None
+    ) -> Iterator[tuple[int, Episode]]:
+        """(index, episode) of each stored record in order, indices counting every record.
+
+        A record that is damaged, does not decode, or that `check` refuses (raising
+        EpisodeError) is quarantined: copied to `quarantine/` beside the log (once), logged
+        in one line, and skipped."""
+        for index, record in enumerate(Records(self.path)):
+            try:
+                ep = record.episode()
+                if check is not None:
+                    check(ep)
+            except EpisodeError as e:
+                self._quarantine(record, str(e))
+                continue
+            yield index, ep
+
+    def _quarantine(self, record: Record, reason: str) -> None:
+        """Copy a refused record aside (the writer only; a reader just says so) and log it."""
+        folder = self.path.parent / "quarantine"
+        target = folder / f"{self.path.name}.{record.offset:012d}"
+        if self.readonly:
+            log.warning(
+                "episode log %s: skipping the record at byte %d (%s)",
+                self.path,
+                record.offset,
+                reason,
+            )
+            return
+        if not target.exists():
+            folder.mkdir(exist_ok=True)
+            with open(self.path, "rb") as f:
+                f.seek(record.offset)
+                target.write_bytes(f.read(record.end - record.offset))
+        log.warning(
+            "episode log %s: record at byte %d quarantined (%s), copy in %s; going on",
+            self.path,
+            record.offset,
+            reason,
+            target,
+        )
 
     def close(self) -> None:
         with self._lock:
-            if self._file is not None:
-                self._file.close()
+            if self._fd is not None:
+                os.close(self._fd)
+                self._fd = None
