@@ -54,7 +54,7 @@ from tadpole.common.auth import TOKEN_ENV, read_tls_files, validate_token
 from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode
 from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind
-from tadpole.common.status import InvalidRequest, abort, deadline_of, time_left
+from tadpole.common.status import InvalidRequest, NotReady, abort, deadline_of, time_left
 from tadpole.common.threads import configure_torch
 from tadpole.common.transport import Slots
 from tadpole.config import from_args
@@ -64,6 +64,7 @@ from tadpole.learner.config import apply_overrides as apply_overrides  # re-expo
 from tadpole.learner.episode_log import EpisodeLog
 from tadpole.learner.replay import ReplayBuffer
 from tadpole.learner.tdmpc import TDMPC, load_checkpoint, save_checkpoint
+from tadpole.learner.validate import EpisodeCheck
 from tadpole.protos import learner_pb2, learner_pb2_grpc
 
 log = logging.getLogger(__name__)
@@ -213,6 +214,7 @@ class Learner:
         self._weights: tuple[int, bytes] = (0, b"")
         self._last_losses: dict[str, float] = {}
         self._rate = _Rate()
+        self.check = EpisodeCheck(config.task, self.obs_dim, self.action_dim, self.episode_steps)
         self.log = EpisodeLog(self.run_dir / "episodes.log", fsync=config.fsync)
         self._resume()
         self._metrics = _MetricsWriter(self.run_dir, config.tensorboard)
@@ -244,11 +246,13 @@ class Learner:
             meta = json.loads((found / "learner.json").read_text())
         at_checkpoint = int(meta.get("log_records", 0))
         loaded = False
-        for i, ep in enumerate(self.log):
-            if i == at_checkpoint and meta:
+        for i, ep in self.log.replay(self.check):  # refused records: quarantined, skipped
+            if i >= at_checkpoint and meta and not loaded:
                 self._load_checkpoint(ckpt, meta)
                 loaded = True
+            self.log_records = i  # the records before this one, quarantined ones included
             self._ingest(ep)
+        self.log_records = self.log.records
         if meta and not loaded:
             if self.log_records != at_checkpoint:
                 raise RuntimeError(
@@ -335,12 +339,9 @@ class Learner:
         self.train_episodes += 1
 
     def put_episode(self, ep: Episode) -> tuple[bool, bool]:
-        """Store `ep` durably, then train on it. Returns (duplicate, request_eval)."""
-        if ep.obs.shape[1] != self.obs_dim or ep.action.shape[1] != self.action_dim:
-            raise EpisodeError(
-                f"episode has obs_dim {ep.obs.shape[1]} and action_dim {ep.action.shape[1]}; "
-                f"this learner's {self.config.task} has {self.obs_dim} and {self.action_dim}"
-            )
+        """Check `ep` (`EpisodeCheck`: EpisodeError, nothing stored), store it durably, then
+        train on it. Returns (duplicate, request_eval)."""
+        self.check(ep)
         with self._lock:
             if not self.log.append(ep):
                 return True, False
@@ -769,6 +770,8 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             duplicate, request_eval = self.learner.put_episode(ep)
         except EpisodeError as e:
             abort(context, InvalidRequest(f"bad episode: {e}"))
+        except OSError as e:  # the log could not be written (a full disk): rolled back, retry
+            abort(context, NotReady(f"the episode log could not be written ({e.strerror or e})"))
         return learner_pb2.EpisodeAck(
             actor_id=request.actor_id,
             episode=request.episode,
