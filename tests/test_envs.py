@@ -197,6 +197,39 @@ def test_floor_is_the_authors_tinted_grass_material(name: str) -> None:
         env.close()
 
 
+@pytest.mark.parametrize("name", ["humanoid-walk", "dog-trot"])
+def test_grass_tile_is_the_authors_1_35_m(name: str) -> None:
+    """The floor renders as the authors' material does (texrepeat 100 100, not uniform, over
+    the 135 m half-size plane: one tile per 1.35 m) to within 1/255 mean absolute difference;
+    the 2 m tile it replaces does not."""
+    import copy
+
+    size = 128
+    env = envs.make_env(name, render_size=size, render_quality="fast")
+    try:
+        env.reset()
+        model = env.sim.model
+        mat = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, "tadpole_grass")
+        floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+        assert model.geom_size[floor][0] == 135.0
+        frame = env.render().astype(float)
+
+        def with_material(texrepeat: tuple[float, float], uniform: int) -> np.ndarray:
+            ref = copy.deepcopy(model)  # the render context caches materials: a fresh one
+            ref.mat_texrepeat[mat], ref.mat_texuniform[mat] = texrepeat, uniform
+            renderer = envs.FrameRenderer(ref, size, size, frozenset())
+            try:
+                return renderer.render(env.sim.data, env.camera).astype(float)
+            finally:
+                renderer.close()
+
+        authors = with_material((100.0, 100.0), 0)
+        assert np.abs(frame - authors).mean() <= 1.0  # 1/255 of the range
+        assert np.abs(with_material((0.5, 0.5), 1) - authors).mean() > 2.0  # the 2 m tile
+    finally:
+        env.close()
+
+
 def test_gt_reward_is_the_unchanged_suite_reward() -> None:
     from dm_control.suite import humanoid
 

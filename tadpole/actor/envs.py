@@ -233,7 +233,7 @@ def step_reward(text_reward: float, success: bool | float, bonus: float) -> floa
 # --- dm_control scenes ----------------------------------------------------------------------
 
 _FLOOR_HALF_SIZE = 135  # metres; the authors' floor, grass to the horizon
-_GRASS_TILE_M = 2.0  # one grass texture tile per 2 m x 2 m of floor
+_GRASS_TILE_M = _FLOOR_HALF_SIZE / 100  # 1.35 m: the authors' texrepeat 100 over the half-size
 # Humanoid: in front of the body, tracking the centre of mass and looking back at it.
 _HUMANOID_FRONT_CAMERA = {"pos": "3 0 0.2", "xyaxes": "0 1 0 -1 0 5", "mode": "trackcom"}
 # The authors' grass material: the texture tinted (0.8, 0.9, 0.8), specular 1, shininess 1, no
