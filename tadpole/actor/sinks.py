@@ -1,29 +1,21 @@
 """Where the actor's complete episodes go: the learner (`Outbox`, exactly once: an episode
-leaves only when its acknowledgement arrives) or a local file (`EpisodeFile`, with
-`read_episodes` to read it back)."""
+leaves only when its acknowledgement arrives) or a local file (`EpisodeFile`: the checksummed
+records of the learner's log, which `tadpole.common.episodes.read_episodes` reads back)."""
 
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-import msgpack
-
 from tadpole.actor.links import POLL_S, ActorError, LearnerLink, Stopped
-from tadpole.common.episodes import (
-    MAX_EPISODE_BYTES,
-    Episode,
-    EpisodeError,
-    decode_episode,
-    encode_episode,
-)
+from tadpole.common.episodes import Episode, encode_episode, encode_record, read_episodes
+
+__all__ = ["ActorStats", "EpisodeFile", "Outbox", "read_episodes"]
 
 
 @dataclass
@@ -140,7 +132,8 @@ class Outbox:
 
 class EpisodeFile:
     """`--learner none --output FILE`: episodes appended to a local file, each as soon as it is
-    complete. The file is a msgpack stream of bin objects, each one `encode_episode` document."""
+    complete, as the records of the learner's log (`encode_record`: checksummed, so a torn or
+    damaged record is detected; `read_episodes` reads either file)."""
 
     def __init__(self, path: str | Path | None, stats: ActorStats) -> None:
         self.path = None if path is None else Path(path)
@@ -155,10 +148,10 @@ class EpisodeFile:
         return 0
 
     def put(self, episode: Episode) -> None:
-        """Appends one episode (flushed to the OS at once, whole or not at all on the reader's
-        side: a torn tail is detected by read_episodes)."""
+        """Appends one episode (flushed to the OS at once; a torn tail is detected by
+        read_episodes)."""
         if self._file is not None:
-            self._file.write(msgpack.packb(encode_episode(episode), use_bin_type=True))
+            self._file.write(encode_record(episode))
             self._file.flush()
         self._stats.delivered += 1
 
@@ -177,27 +170,3 @@ class EpisodeFile:
             self._file.close()
             self._file = None
         return 0
-
-
-def read_episodes(path: str | Path) -> Iterator[Episode]:
-    """The episodes of an `--output` file, in order; EpisodeError names a damaged record."""
-    with open(path, "rb") as f:
-        unpacker = msgpack.Unpacker(
-            f, max_bin_len=MAX_EPISODE_BYTES, max_str_len=0, max_array_len=0, max_map_len=0
-        )
-        index = 0
-        while True:
-            try:
-                record = unpacker.unpack()
-            except msgpack.OutOfData:
-                if unpacker.tell() != os.fstat(f.fileno()).st_size:
-                    raise EpisodeError(
-                        f"{path}: record {index} is cut short (a torn write?)"
-                    ) from None
-                return
-            except Exception as e:  # a torn or foreign record
-                raise EpisodeError(f"{path}: record {index}: {type(e).__name__}: {e}") from None
-            if not isinstance(record, bytes):
-                raise EpisodeError(f"{path}: record {index} is not an episode document")
-            yield decode_episode(record)
-            index += 1
