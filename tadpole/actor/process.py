@@ -17,7 +17,7 @@ actor pauses and says why. SIGINT/SIGTERM drop the round in flight (never half-s
 to `flush_timeout_s` for the outbox to drain, and exit 0.
 
 `--learner none` needs no learner: actions are uniform random, chosen here, and episodes are
-appended to `--output` (a msgpack file, `read_episodes` reads it back).
+appended to `--output` (the learner log's records, `read_episodes` reads it back).
 
     python -m tadpole.actor.process --env cartpole-swingup --render-size 64 \
         --render-quality fast --reward-server 127.0.0.1:50051 --learner none --max-steps 50
