@@ -37,7 +37,7 @@ class ActorConfig:
     )
     output: str | None = field(
         default=None,
-        metadata={"help": "with --learner none: append episodes to this msgpack file"},
+        metadata={"help": "with --learner none: append episodes here (as learner log records)"},
     )
     num_envs: int = field(default=1, metadata={"help": "environments stepped in lockstep (K)"})
     seed: int = field(default=0, metadata={"help": "seed of the envs, actions and reward noise"})
