@@ -450,5 +450,11 @@ def __getattr__(name: str) -> Any:
     if name in ("TadpoleReward", "TadpoleVectorReward", "TadpoleVideoReward"):
         import importlib
 
-        return getattr(importlib.import_module("tadpole.gym"), name)
+        from tadpole.common.extras import require
+
+        try:
+            module = importlib.import_module("tadpole.gym")
+        except ModuleNotFoundError as e:  # no gymnasium: one line saying how to install it
+            raise require(e, f"tadpole.client.{name}", "gym") from None
+        return getattr(module, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

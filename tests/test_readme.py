@@ -51,7 +51,8 @@ def _find(name: str) -> tuple[str, str, str | None]:
 
 
 def test_the_readme_names_its_examples():
-    assert {"score-cli", "client", "gym", "http", "video", "run-humanoid"} <= set(examples())
+    names = {"score-cli", "client", "gym", "gym-ids", "http", "video", "run-humanoid"}
+    assert names | set(TRAINING) <= set(examples())
     for name, (_, _, out) in examples().items():
         assert out is not None, f"example {name} shows no output"
 
@@ -122,12 +123,36 @@ def run_example(
     return out.stdout
 
 
-@pytest.mark.parametrize("name", ["score-cli", "client", "gym", "http", "video"])
+@pytest.mark.parametrize("name", ["score-cli", "client", "gym", "gym-ids", "http", "video"])
 def test_an_example_prints_what_the_readme_shows(name, server, tmp_path):
     lang, code, expected = _find(name)
     assert expected is not None
     got = run_example(code, lang, tmp_path, server)
     assert got.strip() == expected.strip()
+
+
+TRAINING = {"sb3": 256, "cleanrl": 512, "rllib": 200}
+"""The examples that train (a few hundred env steps each, against the README's server), and
+the env steps each asks for. Training is not deterministic across machines, so their printed
+lines are compared with every number masked, and the env steps checked apart."""
+
+_NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
+def masked(text: str) -> list[str]:
+    return [_NUMBER.sub("#", line) for line in text.strip().splitlines()]
+
+
+@pytest.mark.parametrize("name", ["sb3", "cleanrl", pytest.param("rllib", marks=pytest.mark.slow)])
+@pytest.mark.timeout(900)
+def test_a_training_example_prints_the_lines_the_readme_shows(name, server, tmp_path):
+    lang, code, expected = _find(name)
+    assert expected is not None
+    script = "scripts/cleanrl_ppo.py"  # the example runs from a clone's root; tmp_path is not
+    got = run_example(code, lang, tmp_path, {**server, script: str(ROOT / script)})
+    assert masked(got) == masked(expected), got
+    steps = [int(s) for s in re.findall(r"(\d+) env steps", got)]
+    assert steps and steps[-1] >= TRAINING[name], got  # it trained for what it asked
 
 
 def _free_port() -> int:
