@@ -1,19 +1,20 @@
 """`tadpole run --ray` on a real two-node Ray cluster started on this machine.
 
 The head node stands in for a GPU node (custom resource `gpu_node`), the second node for a CPU
-node (`cpu_node`); both advertise 127.0.0.2 so all traffic stays on loopback. The job uses
+node (`cpu_node`); both advertise 127.0.0.2 so all traffic stays on loopback. The cluster is
+the test's own (tadpole.benchmarks.local_ray: own temp dir, ports and token), and the test
+stops only it: a Ray cluster of the user's on this machine keeps running. The job uses
 the mock scorer (it stands in for the diffusion model); everything else is real: Ray's
 placement and restarts, gRPC between the processes, MuJoCo, TD-MPC and the episode log.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
-import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,45 +23,21 @@ from pathlib import Path
 
 import pytest
 
+from tadpole.benchmarks.local_ray import NODE_IP, RAY, LocalRay, free_ports
 from tadpole.learner.episode_log import EpisodeLog
 
 pytestmark = pytest.mark.slow
 
-RAY = str(Path(sys.executable).with_name("ray"))
-NODE_IP = "127.0.0.2"
-"""A loopback address that Ray does not rewrite to the host's interface address (it does so for
-127.0.0.1 and localhost), so that every connection stays on loopback."""
-ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-ENV.setdefault("MUJOCO_GL", "egl")
-# Ray >= 2.61 turns token authentication on by default: every node, the driver and this test
-# share one token (older Ray ignores these)
-ENV |= {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((NODE_IP, 0))
-        return int(s.getsockname()[1])
-
-
-def ray_start(cpus: int, *args: str) -> None:
-    common = ["--node-ip-address", NODE_IP, "--num-cpus", str(cpus),
-              "--object-store-memory", str(80 * 2**20), "--disable-usage-stats"]  # fmt: skip
-    out = subprocess.run([RAY, "start", *args, *common], env=ENV, capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
+ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    port = free_port()
-    address = f"{NODE_IP}:{port}"
-    try:
-        ray_start(2, "--head", "--port", str(port), "--resources", '{"gpu_node": 2}',
-                  "--include-dashboard=false")  # fmt: skip
-        ray_start(3, "--address", address, "--resources", '{"cpu_node": 3}')  # 3 actors
-        yield address
-    finally:
-        subprocess.run([RAY, "stop", "--force"], env=ENV, capture_output=True)
+def ray_cluster():
+    """Two nodes of a Ray cluster of the test's own (temp dir, ports, token; see LocalRay)."""
+    with LocalRay(base_env=ENV) as local:
+        local.start_node(2, {"gpu_node": 2}, head=True)
+        local.start_node(3, {"cpu_node": 3})  # 3 actors
+        yield local
 
 
 def wait_for(what: str, predicate, proc: subprocess.Popen, log: Path, timeout_s: float = 420.0):
@@ -76,7 +53,7 @@ def wait_for(what: str, predicate, proc: subprocess.Popen, log: Path, timeout_s:
     pytest.fail(f"timed out waiting for {what}:\n{log.read_text()[-3000:]}")
 
 
-def node_kinds(address: str) -> dict[str, str]:
+def node_kinds(cluster: LocalRay) -> dict[str, str]:
     """Node id -> "gpu" or "cpu" (its stand-in resource), asked from a driver of its own."""
     probe = (
         "import json, sys, ray\n"
@@ -84,8 +61,8 @@ def node_kinds(address: str) -> dict[str, str]:
         "print(json.dumps({n['NodeID']: 'gpu' if 'gpu_node' in n['Resources'] else 'cpu'"
         " for n in ray.nodes() if n['Alive']}))\n"
     )
-    out = subprocess.run([sys.executable, "-c", probe, address], env=ENV, capture_output=True,
-                         text=True, timeout=120)  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", probe, cluster.address], env=cluster.env,
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -103,9 +80,10 @@ def episodes(run_dir: Path) -> list:
 
 
 @pytest.mark.timeout(1500)
-def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster, tmp_path):
+def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_cluster, tmp_path):
     run_dir, log = tmp_path / "run", tmp_path / "run.log"
-    argv = [sys.executable, "-m", "tadpole", "run", "--ray", cluster, "--scorer", "mock",
+    argv = [sys.executable, "-m", "tadpole", "run", "--ray", ray_cluster.address, "--scorer",
+            "mock",
             "--task", "cartpole-swingup", "--steps", "480", "--actors", "2",
             "--episode-steps", "40", "--checkpoint-every", "80", "--run-dir", str(run_dir),
             "--no-progress",
@@ -114,13 +92,13 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster
             "--set", "seed_steps=80", "batch_size=32", "num_samples=64", "num_elites=8",
             "iterations=2", "updates_per_step=0.25"]  # fmt: skip
     with open(log, "w") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=ENV)
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=ray_cluster.env)
     try:
         roles = {"reward-0", "learner", "actor-0", "actor-1"}
         where = wait_for("every process to start", lambda: roles <= set(placement(run_dir))
                          and placement(run_dir), proc, log)  # fmt: skip
 
-        kind = node_kinds(cluster)
+        kind = node_kinds(ray_cluster)
         assert sorted(set(kind.values())) == ["cpu", "gpu"], kind
         placed = {name: kind[w["node_id"]] for name, w in where.items()}
         assert placed == {"reward-0": "gpu", "learner": "gpu", "actor-0": "cpu",
@@ -128,7 +106,7 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster
 
         # more actors while it runs: `tadpole scale RUN --actors 3`, placed on the CPU node
         scale = [sys.executable, "-m", "tadpole", "scale", str(run_dir), "--actors", "3"]
-        assert subprocess.run(scale, env=ENV, capture_output=True).returncode == 0
+        assert subprocess.run(scale, env=ray_cluster.env, capture_output=True).returncode == 0
         added = wait_for("a third actor", lambda: placement(run_dir).get("actor-2"), proc, log)
         assert kind[added["node_id"]] == "cpu", added
 
@@ -160,3 +138,68 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(cluster
         clean = "actor-0~1" if name == "actor-0" else name
         assert said[-1] == len(by_actor.get(clean, [])), (name, said, dict(by_actor))
     assert (run_dir / "checkpoint").exists() and (run_dir / "plot.png").exists()
+
+
+# --- isolation: the bench and this fixture leave a user's own Ray alone ------------------------
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.fixture
+def users_ray():
+    """An unrelated Ray cluster, started the way a user starts one (`ray start --head`)."""
+    other = LocalRay(base_env=ENV)  # for a temp dir, a token and its clean-up by marker only
+    gcs, client, dashboard, agent = free_ports(4)
+    argv = [RAY, "start", "--head", "--node-ip-address", NODE_IP, "--port", str(gcs),
+            "--temp-dir", other.temp_dir, "--num-cpus", "1", "--object-store-memory",
+            str(80 * 2**20), "--ray-client-server-port", str(client), "--dashboard-port",
+            str(dashboard), "--dashboard-agent-listen-port", str(agent),
+            "--include-dashboard=false", "--disable-usage-stats"]  # fmt: skip
+    out = subprocess.run(argv, env=other.env, capture_output=True, text=True, timeout=300)
+    try:
+        assert out.returncode == 0, out.stdout + out.stderr
+        other.address = f"{NODE_IP}:{gcs}"
+        yield other
+    finally:
+        other.stop()  # its processes, found by their marker: nothing else
+
+
+def healthy(cluster: LocalRay) -> bool:
+    check = [RAY, "health-check", "--address", cluster.address]
+    return subprocess.run(check, env=cluster.env, capture_output=True, timeout=120).returncode == 0
+
+
+@pytest.mark.timeout(1200)
+def test_bench_and_fixture_stop_only_their_own_ray(users_ray):
+    theirs = users_ray.pids()
+    assert theirs and healthy(users_ray)
+    with LocalRay(base_env=ENV) as mine:  # what the fixture above does, on a smaller scale
+        mine.start_node(1, head=True)
+        mine.start_node(1, {"cpu_node": 1})
+        ours = mine.pids()
+        assert ours and not set(ours) & set(theirs)
+    assert not [p for p in ours if pid_alive(p)], "a process of the stopped cluster lives on"
+    bench = [sys.executable, "-m", "tadpole", "bench", "ray", "--rounds", "1", "--steps", "240",
+             "--actors", "1", "--idle-s", "1"]  # fmt: skip
+    out = subprocess.run(bench, env=ENV, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout + out.stderr[-3000:]
+    assert "Ray / local env steps/s: median" in out.stdout, out.stdout
+    assert "Ray's own daemons:" in out.stdout, out.stdout
+    assert all(pid_alive(p) for p in theirs), "the bench or the fixture stopped the user's Ray"
+    assert healthy(users_ray)
+
+
+def test_bench_says_why_ray_did_not_start(monkeypatch, capsys):
+    from tadpole.benchmarks import local_ray, ray_overhead
+
+    tiny = functools.partial(local_ray.LocalRay, object_store_bytes=1000)  # below Ray's minimum
+    monkeypatch.setattr(ray_overhead, "LocalRay", tiny)
+    assert ray_overhead.main(["--rounds", "1", "--steps", "40", "--idle-s", "0"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("tadpole bench ray: Ray did not start: "), err
+    assert "object store memory" in err[0] and "minimum" in err[0], err
