@@ -245,13 +245,15 @@ class Learner:
         if found is not None:
             meta = json.loads((found / "learner.json").read_text())
         at_checkpoint = int(meta.get("log_records", 0))
+        # the checkpoint's replay was filled under its step budget: refill it the same way
+        then = int(meta.get("train_steps", self.cfg.train_steps))
         loaded = False
         for i, ep in self.log.replay(self.check):  # refused records: quarantined, skipped
             if i >= at_checkpoint and meta and not loaded:
                 self._load_checkpoint(ckpt, meta)
                 loaded = True
             self.log_records = i  # the records before this one, quarantined ones included
-            self._ingest(ep)
+            self._ingest(ep, then if i < at_checkpoint else self.cfg.train_steps)
         self.log_records = self.log.records
         if meta and not loaded:
             if self.log_records != at_checkpoint:
@@ -297,6 +299,7 @@ class Learner:
                 "updates": self.updates,
                 "env_steps": self.env_steps,
                 "log_records": self.log_records,
+                "train_steps": self.cfg.train_steps,  # the budget the replay was filled under
                 "act_rng": self._rng.bit_generator.state,
                 "plan_generator": self._plan_generator.get_state().tolist(),
                 "time": time.time(),
@@ -321,7 +324,7 @@ class Learner:
 
     # --- episodes ---------------------------------------------------------------------------
 
-    def _ingest(self, ep: Episode) -> None:
+    def _ingest(self, ep: Episode, train_steps: int | None = None) -> None:
         """Count a logged episode and, unless it is an evaluation one, add it to the replay:
         as much of it as the step budget takes (`budget.fit`; the log keeps it whole)."""
         self.log_records += 1
@@ -329,7 +332,8 @@ class Learner:
             return
         if ep.obs.shape[1] != self.obs_dim or ep.action.shape[1] != self.action_dim:
             return  # refused at upload; never in a healthy log
-        fitted = budget.fit(ep, self.env_steps, self.cfg.train_steps)
+        limit = self.cfg.train_steps if train_steps is None else train_steps
+        fitted = budget.fit(ep, self.env_steps, limit)
         if fitted is None:  # the budget is full: logged (delivered), not trained on
             self.past_budget += 1
             return
