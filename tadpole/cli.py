@@ -439,23 +439,17 @@ DELEGATED = {
 """Subcommands whose module parses its own flags: (module with `main(argv)`, its light parser
 `module:function` that imports no torch, diffusers, MuJoCo or gymnasium, summary)."""
 
-EXTRAS = {"torch": "server", "diffusers": "server", "transformers": "server"}
-EXTRAS |= {"mujoco": "sim", "dm_control": "sim", "metaworld": "sim", "gymnasium": "sim"}
-EXTRAS |= {"tensorboard": "learn", "tqdm": "learn", "matplotlib": "learn"}
-"""Top-level module -> the extra that installs it, for a one-line "install this" message."""
-
 
 def _missing_extra(command: str, e: ModuleNotFoundError) -> int:
     """One line naming the extra to install, for a subcommand whose extra is missing."""
+    from tadpole.common.extras import EXTRAS, hint
+
     top = (e.name or "").partition(".")[0]
-    extra = EXTRAS.get(top)
-    if extra is None:
+    extra = "sim" if top == "gymnasium" else EXTRAS.get(top)  # the CLI's envs need all of sim
+    line = hint(top, extra, f"tadpole {command}") if extra else None
+    if line is None:
         raise e
-    print(
-        f"tadpole {command}: needs the {extra!r} extra ({top} is not installed): "
-        f"pip install 'tadpole-rl[{extra}]'",
-        file=sys.stderr,
-    )
+    print(line, file=sys.stderr)
     return 2
 
 
