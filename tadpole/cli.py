@@ -4,247 +4,20 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
-import threading
 from pathlib import Path
 
-from tadpole.config import ArgumentParser, add_arguments, from_args
+from tadpole.config import ArgumentParser, add_arguments
 
 
 def _serve(args: argparse.Namespace) -> int:
-    import dataclasses
-    import os
+    from tadpole.server.entry import serve
 
-    from tadpole.common.auth import ALLOW_NO_TOKEN_ENV, TOKEN_ENV, validate_token
-    from tadpole.server.models import ModelNotFoundError, offline
-    from tadpole.server.service import RewardServer, ServeConfig
-
-    offline()
-    from tadpole.common.threads import configure_torch
-
-    try:  # before any model loads: torch's pools are sized once
-        intra, interop, threads_from = configure_torch()
-    except ValueError as e:
-        print(f"tadpole serve: {e}", file=sys.stderr)
-        return 2
-    config = from_args(ServeConfig, args)
-    if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
-        config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
-    from tadpole.server.metrics import Metrics, MetricsServer
-
-    metrics = Metrics()  # always: gRPC (image and video) and HTTP record into one registry
-    allow_open = config.insecure_no_token or os.environ.get(ALLOW_NO_TOKEN_ENV, "") == "1"
-    if config.token is None and not is_loopback(config.host) and not allow_open:
-        print(
-            f"tadpole serve: refusing to listen on {config.host} without a token: anyone who "
-            f"reaches the port could score. Set {TOKEN_ENV} (or --token), or opt out with "
-            f"--insecure-no-token / {ALLOW_NO_TOKEN_ENV}=1",
-            file=sys.stderr,
-        )
-        return 2
-    try:
-        if config.token is not None:
-            validate_token(config.token)
-        if "diffusion" in (config.scorer, config.video_scorer):  # before the port is bound
-            from tadpole.server.models import check_device_dtype
-
-            check_device_dtype(config.device, config.dtype)
-        server = RewardServer(config, metrics=metrics)
-    except ValueError as e:
-        print(f"tadpole serve: {e}", file=sys.stderr)
-        return 2
-    metrics_http = None
-    if config.metrics_port is not None:  # bound first: a taken port fails before any loading
-        metrics_http = MetricsServer(
-            metrics,
-            config.host,
-            config.metrics_port,
-            tls_cert=config.tls_cert,
-            tls_key=config.tls_key,
-        )
-        try:
-            metrics_http.start()
-        except OSError as e:
-            print(f"tadpole serve: metrics port {config.metrics_port}: {e}", file=sys.stderr)
-            return 2
-    try:
-        port = server.start()
-    except OSError as e:
-        print(f"tadpole serve: {e}", file=sys.stderr)
-        if metrics_http is not None:
-            metrics_http.stop()
-        return 2
-    what = config.model if config.scorer == "diffusion" else "mock"
-    print(
-        f"tadpole serve: listening on {config.host}:{port}; loading {config.scorer} "
-        f"scorer ({what})",
-        flush=True,
-    )
-    where = {"cores": "all the cores this process may use", "OMP_NUM_THREADS": "OMP_NUM_THREADS"}
-    print(
-        f"tadpole serve: torch uses {intra} intra-op and {interop} inter-op thread(s) "
-        f"({where.get(threads_from, threads_from)}; set OMP_NUM_THREADS to change)",
-        flush=True,
-    )
-    if config.token is not None or config.tls_cert is not None:
-        tls = "TLS on" if config.tls_cert is not None else "no TLS"
-        auth = "a bearer token" if config.token is not None else "no token"
-        print(f"tadpole serve: {tls}; scoring needs {auth} (health stays open)", flush=True)
-    http = None
-    if config.http_port is not None:
-        from tadpole.server.http import HttpServer, create_app
-
-        http = HttpServer(
-            create_app(lambda: server.core, metrics=metrics, token=config.token, config=config),
-            config.host,
-            config.http_port,
-            tls_cert=config.tls_cert,
-            tls_key=config.tls_key,
-            header_timeout_s=config.http_header_timeout_s,
-            body_timeout_s=config.http_body_timeout_s,
-            max_connections=config.http_max_connections,
-        )
-        try:
-            http_port = http.start()
-        except OSError as e:
-            print(f"tadpole serve: HTTP: {e}", file=sys.stderr)
-            if metrics_http is not None:
-                metrics_http.stop()
-            server.stop(0)
-            return 2
-        print(
-            f"tadpole serve: HTTP on {http.scheme}://{config.host}:{http_port} (docs at /docs)",
-            flush=True,
-        )
-    if metrics_http is not None:
-        where_metrics = f"at {metrics_http.url}"
-    elif http is not None:
-        where_metrics = f"at {http.scheme}://{config.host}:{http_port}/metrics"
-    else:
-        where_metrics = "off (set --metrics-port, or --http-port for /metrics there)"
-    print(f"tadpole serve: Prometheus metrics {where_metrics}", flush=True)
-    if config.port_file:  # written atomically: readers never see a partial file
-        tmp = Path(f"{config.port_file}.tmp")
-        tmp.write_text(f"{port}\n")
-        tmp.replace(config.port_file)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        core = _wait_loaded(server, config)
-    except Exception as e:
-        if http is not None:
-            http.stop()
-        if metrics_http is not None:
-            metrics_http.stop()
-        server.stop(0)
-        if isinstance(e, ModelNotFoundError):
-            print(f"tadpole serve: {e}", file=sys.stderr)
-            return 2
-        print(f"tadpole serve: loading the scorer failed: {type(e).__name__}: {e}", file=sys.stderr)
-        return 1
-    scorers = [core.scorer]  # every loaded model: image, then video
-    if server.video_core is not None:
-        scorers.append(server.video_core.scorer)
-    for scorer in scorers:
-        info = scorer.info
-        model = "" if info.model == info.kind else f" {info.model}"
-        invariant = getattr(scorer, "batch_invariant", None)  # diffusion scorers only
-        mode = "" if invariant is None else f", batch-invariant {'on' if invariant else 'off'}"
-        print(
-            f"tadpole serve: SERVING {info.kind} scorer{model} on {info.device} "
-            f"({info.dtype}, {info.resolution}px, {info.prediction_type}{mode})",
-            flush=True,
-        )
-    print(
-        f"tadpole serve: max batch {config.max_batch}, max delay {config.max_delay_ms} ms",
-        flush=True,
-    )
-    stop.wait()
-    print("tadpole serve: shutting down", flush=True)
-    grace = SHUTDOWN_GRACE_S
-    _exit_watchdog(grace + 8.0)
-    http_stopper = None
-    if http is not None:  # both protocols drain side by side, within one grace period
-        http_stopper = threading.Thread(target=http.stop, args=(grace,), daemon=True)
-        http_stopper.start()
-    clean = server.stop(grace=grace)
-    if metrics_http is not None:
-        metrics_http.stop()
-    if http_stopper is not None:
-        http_stopper.join(grace + 2.0)
-        clean = clean and not http_stopper.is_alive()
-    if not clean:
-        # grpcio did not confirm its stop (it can hang after broken streams), or uvicorn did
-        # not end; their threads would hold the interpreter's exit: leave now, in bound.
-        print("tadpole serve: stopped (some calls were still open)", flush=True)
-        sys.stderr.flush()
-        os._exit(0)
-    return 0
-
-
-def _exit_watchdog(seconds: float) -> None:
-    """End the process `seconds` from now whatever still runs (grpcio's stop, a handler
-    thread or an object's finaliser can hang the interpreter's exit): first os._exit(0) from
-    a daemon thread, and SIGALRM's default action (terminate) as the last resort."""
-    import os
-
-    def leave() -> None:
-        os.write(2, b"tadpole serve: shutdown did not finish in time; exiting\n")
-        os._exit(0)
-
-    timer = threading.Timer(seconds, leave)
-    timer.daemon = True
-    timer.start()
-    signal.signal(signal.SIGALRM, signal.SIG_DFL)
-    signal.alarm(int(seconds) + 5)
-
-
-SHUTDOWN_GRACE_S = 2.0
-"""`tadpole serve` lets in-flight calls finish this long after SIGTERM (then at most ~2 s more)."""
-
-
-def is_loopback(host: str) -> bool:
-    """Whether `host` names this machine's loopback only (0.0.0.0 and :: do not)."""
-    import ipaddress
-
-    if host.strip("[]").lower() in ("localhost", "localhost."):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:  # a host name other than localhost: it may resolve anywhere
-        return False
+    return serve(args)
 
 
 class _BadImage(ValueError):
     """An image file that is missing or not an image (one line, no traceback)."""
-
-
-LOAD_PROGRESS_S = 15.0
-"""Seconds between "still loading" lines while the scorers load (real models: minutes)."""
-
-
-def _wait_loaded(server, config):
-    """server.wait_ready(), saying every LOAD_PROGRESS_S which scorer is still loading."""
-    import time
-
-    started = time.monotonic()
-    while True:
-        try:
-            return server.wait_ready(LOAD_PROGRESS_S)
-        except TimeoutError as e:
-            if e is server.load_error:
-                raise
-        if server.core is None:
-            what = f"image scorer ({config.model if config.scorer == 'diffusion' else 'mock'})"
-        else:
-            video = config.video_model if config.video_scorer == "diffusion" else "mock"
-            what = f"video scorer ({video})"
-        print(
-            f"tadpole serve: still loading the {what}: {time.monotonic() - started:.0f} s",
-            flush=True,
-        )
 
 
 def _load_image(path: str):
@@ -429,6 +202,16 @@ DELEGATED = {
         "tadpole.toy.train",
         "tadpole.toy.config:build_train_parser",
         "train the toy cartpole text-to-image model",
+    ),
+    "explain": (
+        "tadpole.explain",
+        "tadpole.explain:build_parser",
+        "PNG strips of what a frame's reward compares, per noise level",
+    ),
+    "prompts": (
+        "tadpole.prompts",
+        "tadpole.prompts:build_parser",
+        "the prompt lab: score recorded episodes against several prompts",
     ),
     "eval-reward": (
         "tadpole.toy.evaluate",

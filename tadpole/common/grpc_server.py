@@ -291,19 +291,25 @@ class GrpcServer:
         *,
         bound_s: float = STOP_BOUND_S,
         then: Callable[[], None] | None = None,
+        after_grace: Callable[[], None] | None = None,
     ) -> bool:
         """NOT_SERVING, let calls finish within `grace`, then cancel them; bounded.
 
-        `then` runs right after the stop began (e.g. failing what open streams wait on, so
-        their handlers return). Returns within grace + bound_s whatever clients do: True if
-        grpcio confirmed the stop, False if not (grpcio's stop can hang after some broken
-        streams; a process that gets False should leave with os._exit).
+        `then` runs right after the stop began (e.g. ending open streams); `after_grace`
+        once the grace ran out with calls still open (e.g. failing the work their handlers
+        wait on, so that their threads return). Returns within grace + bound_s whatever
+        clients do: True if grpcio confirmed the stop, False if not (grpcio's stop can hang
+        after some broken streams; a process that gets False should leave with os._exit).
         """
+        grace = grace or 0.0
         self.health.enter_graceful_shutdown()
         stopped = self.grpc.stop(grace)
         if then is not None:
             then()
-        clean = stopped.wait((grace or 0.0) + bound_s)
+        clean = stopped.wait(grace)
+        if not clean and after_grace is not None:
+            after_grace()
+        clean = clean or stopped.wait(bound_s)
         if not clean:
             log.warning("the gRPC server did not confirm its stop within %.1f s", bound_s)
         self._executor.shutdown(wait=False, cancel_futures=True)

@@ -868,7 +868,8 @@ class LearnerServer:
     def stop(self, grace: float = 2.0) -> bool:
         """Stop serving (bounded: `GrpcServer.stop`), finish the current update, write a final
         checkpoint. False if grpcio did not confirm its stop (leave with os._exit then)."""
-        clean = self.server.stop(grace)
+        # past the grace, fail the plans Act calls still wait on, so their handlers return
+        clean = self.server.stop(grace, after_grace=lambda: self.servicer.batcher.close(0.0))
         self.servicer.batcher.close()
         self._stop.set()
         self.learner.wake()

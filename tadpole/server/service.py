@@ -399,13 +399,16 @@ class RewardServer:
         Returns within grace + bound_s whatever clients did (`GrpcServer.stop`): True if
         grpcio confirmed the stop, False if not (then leave with os._exit, as serve does).
         """
-        deadline = time.monotonic() + (grace or 0.0) + bound_s
 
         def end_streams() -> None:  # fails what streams wait on, so their handlers return
             if self.video_core is not None:
                 self.video_core.close_all()
 
-        clean = self.server.stop(grace, bound_s=bound_s, then=end_streams)
+        def end_work() -> None:  # calls still open past the grace: their handlers return now
+            if self.core is not None:
+                self.core.close(timeout=0.0)
+
+        clean = self.server.stop(grace, bound_s=bound_s, then=end_streams, after_grace=end_work)
         if self.core is not None:
-            self.core.close(timeout=max(0.0, deadline - time.monotonic()))
+            self.core.close(timeout=0.0)
         return clean
