@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -109,3 +110,58 @@ def test_to_epsilon_recovers_the_true_noise(prediction_type):
 def test_to_epsilon_rejects_unknown_type():
     with pytest.raises(ValueError, match="prediction_type"):
         to_epsilon(torch.zeros(1, 1), torch.zeros(1, 1), torch.ones(1), "flow")  # type: ignore[arg-type]
+
+
+# --- normalisations (the paper's appendix, "Normalization Study") ---------------------------
+
+
+def test_each_pointwise_normalization_equals_its_formula():
+    from tadpole.server.reward import normalize_term, symexp, variant_reward
+
+    align = torch.tensor([0.001, -0.0004, 0.0, 0.002], dtype=torch.float64)
+    rec = torch.tensor([0.005, -0.01, 0.002, 0.0], dtype=torch.float64)
+    neg = torch.tensor([0.001, 0.003, -0.002, 0.0], dtype=torch.float64)
+    x, y = 2000.0 * align, 200.0 * rec
+    formulas = {
+        "symlog": lambda v: torch.sign(v) * torch.log(1 + torch.abs(v)),
+        "direct": lambda v: v,
+        "symexp": lambda v: torch.sign(v) * (torch.exp(torch.abs(v)) - 1),
+    }
+    for name, f in formulas.items():
+        torch.testing.assert_close(normalize_term(x, name), f(x))
+        torch.testing.assert_close(combine(align, rec, normalization=name), f(x) + f(y))
+        torch.testing.assert_close(variant_reward("rec", align, rec, normalization=name), f(y))
+        torch.testing.assert_close(
+            variant_reward("contrastive", align, rec, neg, normalization=name),
+            f(200.0 * (rec - neg)),
+        )
+    torch.testing.assert_close(combine(align, rec), combine(align, rec, normalization="symlog"))
+    torch.testing.assert_close(symlog(symexp(x)), x)  # symexp inverts symlog
+    with pytest.raises(ValueError, match="minmax and standardize need running statistics"):
+        normalize_term(x, "minmax")
+
+
+def test_minmax_and_standardize_equal_their_formulas_on_running_statistics():
+    from tadpole.server.reward import RewardStats, minmax_rescale, standardize
+
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(3.0, 2.0, n) for n in (7, 1, 30, 12)]
+    stats = RewardStats()
+    for c in chunks:
+        stats.update(c)
+    seen = np.concatenate(chunks)
+    assert stats.count == seen.size
+    np.testing.assert_allclose([stats.mean, stats.std], [seen.mean(), seen.std()], rtol=1e-12)
+    assert (stats.low, stats.high) == (seen.min(), seen.max())
+    x = np.array([seen.min(), seen.max(), 0.5, 10.0])
+    lo, hi = seen.min(), seen.max()
+    np.testing.assert_allclose(stats.apply(x, "minmax"), 2 * (x - lo) / (hi - lo) - 1)
+    np.testing.assert_allclose(stats.apply(x, "minmax")[:2], [-1.0, 1.0])
+    np.testing.assert_allclose(stats.apply(x, "standardize"), (x - seen.mean()) / seen.std())
+    np.testing.assert_allclose(minmax_rescale(x, 0.0, 10.0), x / 5 - 1)
+    np.testing.assert_allclose(standardize(x, 1.0, 2.0), (x - 1) / 2)
+    np.testing.assert_array_equal(minmax_rescale(x, 1.0, 1.0), np.zeros(4))  # one value seen
+    restored = RewardStats.from_state(stats.state())  # what a checkpoint holds
+    assert restored == stats
+    with pytest.raises(ValueError, match="minmax or standardize"):
+        stats.apply(x, "symlog")

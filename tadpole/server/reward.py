@@ -15,6 +15,20 @@ Reward variants (`variant_reward`); the paper's formula is the default:
     rec          symlog(w_rec * rec)
     contrastive  symlog(w_rec * (rec - rec_negative))
 
+Normalisations (the paper's appendix, "Normalization Study"): `normalization` picks the f in
+f(w_align * align) + f(w_rec * rec) (and f(w_rec * rec), f(w_rec * (rec - rec_negative))):
+
+    symlog   f(x) = sign(x) log(1 + |x|)     (the default, the paper's choice)
+    direct   f(x) = x                         ("direct scaling": no normalisation)
+    symexp   f(x) = sign(x) (exp(|x|) - 1)
+
+The two empirical ones rescale the direct-scaled reward x with running statistics (they need a
+state, so the learner applies them per run and saves them with its checkpoints,
+`RewardStats`):
+
+    minmax        2 (x - min) / (max - min) - 1     (into [-1, 1] over what was seen)
+    standardize   (x - mean) / std
+
 `rec_negative` is `rec` with the negative prompt in place of the prompt (same x_t, same noise),
 so `rec - rec_negative = mean((eps_neg - eps)^2) - mean((eps_cond - eps)^2)`: positive when the
 prompt explains the noisy frame better than the negative prompt does. All three grow with
@@ -25,8 +39,11 @@ cartpole frames scores "a pole pointing up" higher on hanging poles through it).
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 
 # The defaults and variant names live in tadpole.common (no torch there); re-exported here.
@@ -37,6 +54,12 @@ from tadpole.common.defaults import W_REC as W_REC
 from tadpole.common.defaults import RewardVariant as RewardVariant
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
+Normalization = Literal["symlog", "direct", "symexp", "minmax", "standardize"]
+NORMALIZATIONS: tuple[str, ...] = ("symlog", "direct", "symexp", "minmax", "standardize")
+"""Every normalisation; the first three are pointwise (`TERM_NORMALIZATIONS`)."""
+TERM_NORMALIZATIONS: tuple[str, ...] = ("symlog", "direct", "symexp")
+"""The pointwise ones, applied to each weighted term by the reward server."""
+DEFAULT_NORMALIZATION = "symlog"
 
 
 def _acc_dtype(*xs: torch.Tensor) -> torch.dtype:
@@ -50,6 +73,89 @@ def _acc_dtype(*xs: torch.Tensor) -> torch.dtype:
 def symlog(x: torch.Tensor) -> torch.Tensor:
     """sign(x) * log(1 + |x|)."""
     return torch.sign(x) * torch.log1p(torch.abs(x))
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    """sign(x) * (exp(|x|) - 1), the inverse of symlog."""
+    return torch.sign(x) * torch.expm1(torch.abs(x))
+
+
+def normalize_term(x: torch.Tensor, normalization: str = DEFAULT_NORMALIZATION) -> torch.Tensor:
+    """f(x) for a pointwise normalisation: symlog, direct (x itself) or symexp."""
+    if normalization == "symlog":
+        return symlog(x)
+    if normalization == "direct":
+        return x
+    if normalization == "symexp":
+        return symexp(x)
+    raise ValueError(
+        f"normalization {normalization!r} is not pointwise; expected one of "
+        f"{', '.join(TERM_NORMALIZATIONS)} (minmax and standardize need running statistics)"
+    )
+
+
+def minmax_rescale(x: np.ndarray, low: float, high: float) -> np.ndarray:
+    """2 (x - low) / (high - low) - 1: [low, high] onto [-1, 1]; 0 where high == low."""
+    x = np.asarray(x, np.float64)
+    span = high - low
+    if not span > 0:
+        return np.zeros_like(x)
+    return 2.0 * (x - low) / span - 1.0
+
+
+def standardize(x: np.ndarray, mean: float, std: float) -> np.ndarray:
+    """(x - mean) / std; x - mean where std is 0 (one value seen)."""
+    x = np.asarray(x, np.float64)
+    return (x - mean) / std if std > 0 else x - mean
+
+
+@dataclass
+class RewardStats:
+    """Running statistics of the direct-scaled reward (count, mean, M2 by Welford, min, max)
+    for the empirical normalisations; `state()` / `from_state()` go into a checkpoint."""
+
+    count: int = 0
+    mean: float = 0.0
+    m2: float = 0.0
+    low: float = math.inf
+    high: float = -math.inf
+
+    def update(self, x: np.ndarray) -> None:
+        """Add values (any shape) to the statistics (Chan et al.'s parallel Welford step)."""
+        values = np.asarray(x, np.float64).ravel()
+        if not values.size:
+            return
+        n, mean = values.size, float(values.mean())
+        m2 = float(((values - mean) ** 2).sum())
+        total = self.count + n
+        delta = mean - self.mean
+        self.mean += delta * n / total
+        self.m2 += m2 + delta**2 * self.count * n / total
+        self.count = total
+        self.low = min(self.low, float(values.min()))
+        self.high = max(self.high, float(values.max()))
+
+    @property
+    def std(self) -> float:
+        """Population standard deviation of everything seen (0 before two values)."""
+        return math.sqrt(self.m2 / self.count) if self.count else 0.0
+
+    def apply(self, x: np.ndarray, normalization: str) -> np.ndarray:
+        """x rescaled by "minmax" or "standardize" with the statistics as they are now."""
+        if normalization == "minmax":
+            return minmax_rescale(x, self.low, self.high)
+        if normalization == "standardize":
+            return standardize(x, self.mean, self.std)
+        raise ValueError(f"RewardStats applies minmax or standardize, not {normalization!r}")
+
+    def state(self) -> dict[str, float]:
+        return {"count": self.count, "mean": self.mean, "m2": self.m2,
+                "low": self.low, "high": self.high}  # fmt: skip
+
+    @classmethod
+    def from_state(cls, state: dict[str, float]) -> RewardStats:
+        return cls(int(state["count"]), float(state["mean"]), float(state["m2"]),
+                   float(state["low"]), float(state["high"]))  # fmt: skip
 
 
 def _per_sample_mean(x: torch.Tensor) -> torch.Tensor:
@@ -76,10 +182,16 @@ def align_rec(
 
 
 def combine(
-    align: torch.Tensor, rec: torch.Tensor, w_align: float = W_ALIGN, w_rec: float = W_REC
+    align: torch.Tensor,
+    rec: torch.Tensor,
+    w_align: float = W_ALIGN,
+    w_rec: float = W_REC,
+    normalization: str = DEFAULT_NORMALIZATION,
 ) -> torch.Tensor:
-    """reward = symlog(w_align * align) + symlog(w_rec * rec), elementwise."""
-    return symlog(w_align * align) + symlog(w_rec * rec)
+    """reward = f(w_align * align) + f(w_rec * rec), elementwise; f symlog by default."""
+    return normalize_term(w_align * align, normalization) + normalize_term(
+        w_rec * rec, normalization
+    )
 
 
 def variant_reward(
@@ -90,19 +202,21 @@ def variant_reward(
     *,
     w_align: float = W_ALIGN,
     w_rec: float = W_REC,
+    normalization: str = DEFAULT_NORMALIZATION,
 ) -> torch.Tensor:
     """The reward of one variant from per-sample terms (see the module docstring), elementwise.
 
-    `rec_negative` is needed by "contrastive" only; `w_align` is used by "paper" only.
+    `rec_negative` is needed by "contrastive" only; `w_align` is used by "paper" only;
+    `normalization` is the pointwise f (symlog, direct or symexp).
     """
     if variant == "paper":
-        return combine(align, rec, w_align, w_rec)
+        return combine(align, rec, w_align, w_rec, normalization)
     if variant == "rec":
-        return symlog(w_rec * rec)
+        return normalize_term(w_rec * rec, normalization)
     if variant == "contrastive":
         if rec_negative is None:
             raise ValueError("the contrastive variant needs rec_negative (a negative prompt)")
-        return symlog(w_rec * (rec - rec_negative))
+        return normalize_term(w_rec * (rec - rec_negative), normalization)
     raise ValueError(f"unknown reward variant {variant!r}; expected one of {', '.join(VARIANTS)}")
 
 
