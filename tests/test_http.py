@@ -516,12 +516,17 @@ def test_a_connection_past_the_bound_evicts_the_one_waiting_longest_for_a_head(s
     port = http_server.start()
     try:
         held = [raw_connection(port) for _ in range(3)]
+        for conn in held:
+            conn.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # and no more
         from test_server_limits import wait_until
 
         state = http_server.server.server_state
-        wait_until(lambda: len(state.connections) == 3, "the server accepted the three")
+        wait_until(
+            lambda: len(state.connections) == 3 and all(c._heard for c in state.connections),
+            "the server read the three half heads",
+        )
         extra = raw_connection(port)
-        assert closed_by_server(held[0])  # the oldest silent one made room
+        assert closed_by_server(held[0])  # the oldest stalled one made room
         extra.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
         answer = b""
         while chunk := extra.recv(65536):

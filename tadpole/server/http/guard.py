@@ -6,7 +6,8 @@ Kept apart, so that no kind of client shuts out another:
   a body within the body timeout (+ 5 s), and a head is at most `MAX_HEAD_BYTES` (431).
   At `max_connections`, a new connection evicts the one that has waited longest for a request
   head (a slowloris socket, or an idle keep-alive one) instead of being refused, so sockets
-  that never send a request cannot deny the clients that do.
+  that never send a request cannot deny the clients that do. A connection not yet heard from
+  is spared for `SPARED_S` (the event loop may not have read its head yet).
 - **Request bytes** (`BodyBudget`, `read_body`): a body holds bytes of the shared budget
   (`Admission`, both protocols) only as they arrive, never as declared, and at most the
   message limit per connection (413 past it). A client that declares 64 MiB and trickles a
@@ -40,6 +41,8 @@ log = logging.getLogger("tadpole.server.http")
 
 MAX_HEAD_BYTES = 16 * 1024
 """Largest request head (request line and headers) accepted; larger ones get 431."""
+SPARED_S = 1.0
+"""A new connection that has sent nothing yet is not evicted for this long."""
 
 Scope = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[MutableMapping[str, Any]]]
@@ -220,6 +223,8 @@ def guarded_protocol(
     class GuardedH11Protocol(H11Protocol):
         _timer: asyncio.TimerHandle | None = None
         _timer_state: object = None
+        _heard = False  # bytes came in since it began waiting for this head
+        _since = 0.0  # when it began waiting for this head (loop time)
 
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
@@ -228,7 +233,7 @@ def guarded_protocol(
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
             if len(self.connections) > max_connections:
-                victim = next(iter(waiting), None)
+                victim = self._victim()
                 if victim is None:
                     refused_log(
                         "HTTP: %d connections are in requests; closing new ones", max_connections
@@ -246,6 +251,7 @@ def guarded_protocol(
         def data_received(self, data: bytes) -> None:
             if self.conn.their_state is h11.IDLE and self._head_too_large(data):
                 return
+            self._heard = True
             super().data_received(data)
             self._watch()
 
@@ -268,11 +274,20 @@ def guarded_protocol(
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
+            self._heard = True  # a keep-alive connection waiting for its next head
             self._watch()
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._cancel()
             super().connection_lost(exc)
+
+        def _victim(self) -> Any:
+            """The connection waiting longest for a head that may be evicted, or None."""
+            spared_since = self.loop.time() - SPARED_S
+            for conn in waiting:
+                if conn._heard or conn._since <= spared_since:
+                    return conn
+            return None
 
         def _evict(self) -> None:
             self._cancel()
@@ -294,6 +309,7 @@ def guarded_protocol(
             self._cancel()
             if state is h11.IDLE:
                 waiting[self] = None
+                self._since = self.loop.time()
                 self._arm(state, header_timeout_s, "request head")
             elif state is h11.SEND_BODY:
                 self._arm(state, body_timeout_s + 5.0, "request body")

@@ -27,10 +27,10 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 import tadpole
+from tadpole.common.auth import http_token_guard
 from tadpole.common.batcher import DeadlineExpired
 from tadpole.common.serve_config import ServeConfig
 from tadpole.common.status import NotReady, one_line
-from tadpole.common.auth import http_token_guard
 from tadpole.server.http.codec import (
     Reject,
     encode,
