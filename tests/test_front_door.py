@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from PIL import Image
 
@@ -122,3 +123,85 @@ def test_serve_with_a_missing_model_says_so_once_and_how_to_get_it(tmp_path):
     assert out.stderr.count("model 'no/such-model' not found") == 1, out.stderr
     assert "hf download no/such-model" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_serve_finds_the_shipped_toy_model_by_name_and_defaults_to_its_contrastive_reward(
+    tmp_path,
+):
+    """`--model toy-cartpole` is the packaged model (from any folder), and with no --variant it
+    is served with the variant that carries signal on it: contrastive against its negative."""
+    from tadpole.client import RewardClient
+
+    port_file = tmp_path / "port"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tadpole",
+            "serve",
+            "--scorer",
+            "diffusion",
+            "--model",
+            "toy-cartpole",
+            "--port",
+            "0",
+            "--port-file",
+            str(port_file),
+        ],  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=tmp_path,
+    )
+    try:
+        assert proc.stdout is not None
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if "SERVING" in line:
+                break
+        else:
+            pytest.fail(f"serve exited with {proc.wait()}:\n{''.join(lines)}")
+        with RewardClient(f"127.0.0.1:{int(port_file.read_text())}") as client:
+            info = client.info()
+            frames = np.zeros((1, 64, 64, 3), np.uint8)
+            result = client.score(frames, "a pole pointing up", seeds=[0])
+    finally:
+        proc.terminate()
+        proc.wait(60)
+    assert info.variant == "contrastive"
+    assert info.negative_prompt == "a pole hanging down"
+    assert result.rec_negative.size == 1  # scored against the negative prompt
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "variant", "negative"),
+    [
+        ({"scorer": "diffusion", "model": "toy-cartpole"}, "contrastive", "a pole hanging down"),
+        ({"scorer": "diffusion", "model": "toy-cartpole", "variant": "paper"}, "paper", None),
+        ({"scorer": "diffusion", "model": "some/model"}, "paper", None),
+        ({"scorer": "mock"}, "paper", None),
+    ],
+)
+def test_the_served_default_variant_is_the_models_own_unless_asked(kwargs, variant, negative):
+    from tadpole.common.serve_config import ServeConfig
+
+    config = ServeConfig(**kwargs)
+    assert (config.variant, config.negative_prompt) == (variant, negative)
+
+
+def test_run_with_the_toy_model_by_name_plans_its_contrastive_reward():
+    from tadpole.job.plan import RunConfig, make_plan
+    from tadpole.models import TOY_CARTPOLE
+
+    plan = make_plan(RunConfig(model="toy-cartpole"), cuda=False)
+    assert plan.model == str(TOY_CARTPOLE)
+    assert (plan.variant, plan.negative_prompt) == ("contrastive", "a pole hanging down")
+
+
+def test_a_model_name_that_is_nothing_says_what_exists(tmp_path, monkeypatch):
+    from tadpole.server.models import ModelNotFoundError, resolve_model_dir
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ModelNotFoundError, match=r"a shipped model \(toy-cartpole\)"):
+        resolve_model_dir("toy-cartpol")

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 from tadpole.common.threads import budget_for, parse_budget
 from tadpole.config import ArgumentParser, add_arguments
+from tadpole.models import packaged
 
 TOY_MODEL = Path(__file__).resolve().parent.parent / "models" / "toy-cartpole"
 """The toy text-to-image model the project trains and ships (see `tadpole train-toy-model`)."""
@@ -191,7 +192,7 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
         return "mock", None, "asked for (--scorer mock)"
     if config.video:  # Video-TADPoLe: an AnimateDiff model, or the mock video scorer
         if config.model:
-            return "diffusion", config.model, "asked for (--video --model)"
+            return "diffusion", packaged(config.model), "asked for (--video --model)"
         if config.scorer == "diffusion":
             raise ValueError(
                 "--video --scorer diffusion needs --model: an AnimateDiff folder "
@@ -199,7 +200,7 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
             )
         return "mock", None, "--video without --model: the mock video scorer stands in"
     if config.scorer == "diffusion" or config.model:
-        model = config.model or (
+        model = packaged(config.model) or (
             str(TOY_MODEL) if config.task.startswith("cartpole") else SD_IMAGE_MODEL
         )
         return "diffusion", model, "asked for (--scorer diffusion / --model)"
@@ -275,7 +276,8 @@ def check_config(config: RunConfig) -> None:
     if config.negative_prompt is not None and not config.negative_prompt.strip():
         raise ValueError("--negative-prompt is empty")
     if config.variant == "contrastive" and config.negative_prompt is None:
-        toy = config.model in (None, str(TOY_MODEL)) and config.task.startswith("cartpole")
+        cartpole = config.task.startswith("cartpole")
+        toy = packaged(config.model) in (None, str(TOY_MODEL)) and cartpole
         if not toy or config.scorer == "mock":
             raise ValueError("--variant contrastive needs --negative-prompt (what to avoid)")
     if config.model is not None and config.scorer != "mock":

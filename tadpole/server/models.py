@@ -152,11 +152,14 @@ def hf_cache_dir() -> str:
 
 
 def resolve_model_dir(model: str, *, required: tuple[str, ...] = ("model_index.json",)) -> Path:
-    """A local diffusers folder for `model`: the folder itself, or a Hub id's local snapshot.
+    """A local diffusers folder for `model`: the folder itself, a shipped model's folder (by
+    its name, `toy-cartpole`: `tadpole.models.PACKAGED`), or a Hub id's local snapshot.
 
     Raises ModelNotFoundError naming what was looked for and how to get it.
     """
-    path = Path(model).expanduser()
+    from tadpole.models import PACKAGED, packaged
+
+    path = Path(packaged(model) or model).expanduser()
     if path.exists():
         missing = [name for name in required if not (path / name).exists()]
         if missing:
@@ -164,7 +167,10 @@ def resolve_model_dir(model: str, *, required: tuple[str, ...] = ("model_index.j
                 f"{path} is not a diffusers model folder: missing {', '.join(missing)}"
             )
         return path
-    tiny = "or write a tiny random-weight test model with `tadpole make-tiny-model DIR`"
+    tiny = (
+        f"a shipped model ({', '.join(PACKAGED)}), or write a tiny random-weight test model "
+        "with `tadpole make-tiny-model DIR`"
+    )
     looks_like_id = model.count("/") == 1 and not model.startswith((".", "/", "~"))
     if not looks_like_id:
         raise ModelNotFoundError(
