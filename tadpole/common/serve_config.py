@@ -118,12 +118,14 @@ class ServeConfig:
     noise_samples: int = field(
         default=1, metadata={"help": "default noise draws averaged per frame"}
     )
-    variant: Literal["paper", "rec", "contrastive"] = field(
-        default="paper",
+    variant: Literal["paper", "rec", "contrastive"] | None = field(
+        default=None,
         metadata={
             "help": "default reward variant: paper (the paper's weighted sum), rec "
             "(symlog(w_rec*rec)), contrastive (symlog(w_rec*(rec-rec_negative)); requests "
-            "must then send a negative_prompt, or the server has --negative-prompt)"
+            "must then send a negative_prompt, or the server has --negative-prompt). Unset: "
+            "the model's own, contrastive against 'a pole hanging down' for the shipped "
+            "toy-cartpole (its paper variant carries little signal), else paper"
         },
     )
     negative_prompt: str | None = field(
@@ -231,6 +233,15 @@ class ServeConfig:
         return Limits(
             max_request_frames=self.max_request_frames, max_frame_side=self.max_frame_side
         )
+
+    def __post_init__(self) -> None:
+        if self.variant is None:  # the model's own default (tadpole.models.default_variant)
+            from tadpole.models import default_variant
+
+            variant, negative = default_variant(self.model if self.scorer == "diffusion" else None)
+            object.__setattr__(self, "variant", variant)
+            if self.negative_prompt is None:
+                object.__setattr__(self, "negative_prompt", negative)
 
     @property
     def defaults(self) -> Defaults:
