@@ -31,7 +31,7 @@ import pytest
 import yaml
 from packaging.specifiers import SpecifierSet
 
-from tadpole.job import resources as cluster
+from tadpole.job import resources as job_resources
 from tadpole.job.plan import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -342,8 +342,8 @@ def run_argv() -> list[Any]:
 
 
 def job_requests(args: Any, actors: int) -> list[dict[str, float]]:
-    resources = cluster.parse_resources(args.resources)
-    assert set(resources) == set(cluster.ROLES), resources
+    resources = job_resources.parse_resources(args.resources)
+    assert set(resources) == set(job_resources.ROLES), resources
     return (
         [resources["reward"]] * args.reward_replicas
         + [resources["learner"]]
@@ -413,7 +413,7 @@ def test_slurm_script_runs_tadpole_with_flags_it_has():
     argv = [values.get(a, a).replace("$share", "0.5") for a in argv]
     args = build_parser().parse_args(argv[2:])
     assert args.ray == "127.0.0.1:6379"
-    requests = cluster.parse_resources(args.resources)
+    requests = job_resources.parse_resources(args.resources)
     assert requests["reward"]["gpu_node"] and requests["actor"]["cpu_node"]
     starts = [ln for ln in text.splitlines() if "ray start" in ln]
     assert any("gpu_node" in ln for ln in starts) and any("cpu_node" in ln for ln in starts)
@@ -498,7 +498,7 @@ def test_slurm_script_runs_the_job_once_every_node_joined(tmp_path):
     assert "3 Ray nodes up" in out.stdout and len(nodes) == 3
     argv = (tmp_path / "tadpole-argv").read_text().splitlines()
     args = build_parser().parse_args(argv[1:])
-    requests = cluster.parse_resources(args.resources)
+    requests = job_resources.parse_resources(args.resources)
     # two replicas and the learner share the one GPU without asking for more than it has
     assert requests["reward"]["GPU"] * 2 + requests["learner"]["GPU"] <= 1.0
     assert requests["reward"]["GPU"] > 0.33 and args.reward_replicas == 2
@@ -512,13 +512,13 @@ def test_slurm_script_runs_the_job_once_every_node_joined(tmp_path):
 )  # fmt: skip
 def test_bad_resource_requests_are_refused_clearly(spec, error):
     with pytest.raises(ValueError, match=error):
-        cluster.parse_resources([spec])
+        job_resources.parse_resources([spec])
 
 
 def test_resource_requests_become_ray_options():
-    req = cluster.parse_resources(["reward:GPU=0.5,gpu_node=1,memory=1e9"])["reward"]
-    assert cluster.ray_options(req) == {
+    req = job_resources.parse_resources(["reward:GPU=0.5,gpu_node=1,memory=1e9"])["reward"]
+    assert job_resources.ray_options(req) == {
         "num_cpus": 0.0, "num_gpus": 0.5, "memory": 1e9, "resources": {"gpu_node": 1.0}
     }  # fmt: skip
-    assert cluster.default_resources({"GPU": 2.0})["learner"] == {"GPU": 1.0}
-    assert cluster.default_resources({"CPU": 4.0})["reward"] == {"CPU": 1.0}
+    assert job_resources.default_resources({"GPU": 2.0})["learner"] == {"GPU": 1.0}
+    assert job_resources.default_resources({"CPU": 4.0})["reward"] == {"CPU": 1.0}
