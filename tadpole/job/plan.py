@@ -145,6 +145,13 @@ class RunConfig:
     start_timeout_s: float = field(
         default=300.0, metadata={"help": "how long a process may take to become ready"}
     )
+    on_node_loss: Literal["wait", "stop"] = field(
+        default="wait",
+        metadata={
+            "help": "with --ray, when a lost node's processes find no room on the nodes left: "
+            "wait for a node to join, or stop the run (continue it with --resume)"
+        },
+    )
 
 
 @dataclass
@@ -256,6 +263,8 @@ def check_counts(config: RunConfig) -> None:
             raise ValueError(f"{flag} {value}: must be at least {least}")
     if config.start_timeout_s <= 0:
         raise ValueError(f"--start-timeout-s {config.start_timeout_s:g}: must be above 0")
+    if config.resources and not config.ray:
+        raise ValueError("--resources places processes on a Ray cluster: it needs --ray ADDRESS")
 
 
 def check_config(config: RunConfig) -> None:

@@ -1,0 +1,98 @@
+"""Whether the job's processes fit a Ray cluster, and what is missing when they do not.
+
+Plain functions over resource maps (no Ray needed to call or test them): the Ray backend asks
+them before it starts anything, against the live nodes' resources, so that a request the
+cluster cannot satisfy fails at once with the resource named, instead of leaving Ray actors
+pending without a word; and again for processes waiting on a lost node.
+
+    requests  {process name: {resource: amount}}  e.g. {"reward-0": {"CPU": 0.5, "gpu_node": 0.6}}
+    nodes     {node id: {resource: amount}}        a node's total (or free) resources
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+from tadpole.job.resources import _order
+
+Resources = dict[str, float]
+
+
+def fmt(request: Resources) -> str:
+    """`CPU=1, cpu_node=1` (the resources a request asks for, in a stable order)."""
+    return ", ".join(f"{k}={v:g}" for k, v in sorted(request.items()) if v) or "nothing"
+
+
+def role(name: str) -> str:
+    """reward-1 -> reward, actor-0.r1 -> actor, learner -> learner."""
+    return name.split("-", 1)[0]
+
+
+def _fits(request: Resources, free: Resources) -> bool:
+    return all(free.get(k, 0.0) + 1e-9 >= v for k, v in request.items() if v)
+
+
+def place(requests: dict[str, Resources], nodes: dict[str, Resources]) -> dict[str, str | None]:
+    """First fit, largest request first: process name -> node id, or None where none fits."""
+    free = {n: dict(r) for n, r in nodes.items()}
+    out: dict[str, str | None] = {}
+    for name in sorted(requests, key=lambda n: (-sum(requests[n].values()), _order(n))):
+        request = requests[name]
+        out[name] = next((n for n, f in free.items() if _fits(request, f)), None)
+        if out[name] is not None:
+            for k, v in request.items():
+                free[out[name]][k] = free[out[name]].get(k, 0.0) - v
+    return out
+
+
+def shortfall(requests: dict[str, Resources], nodes: dict[str, Resources]) -> str | None:
+    """None if every process fits the nodes at once; else one line naming the resource."""
+    placed = place(requests, nodes)
+    homeless = sorted((n for n, where in placed.items() if where is None), key=_order)
+    if not homeless:
+        return None
+    # 1. more of a resource than the whole cluster has
+    asked: dict[str, float] = defaultdict(float)
+    by_role: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for name, request in requests.items():
+        for k, v in request.items():
+            if v:
+                asked[k] += v
+                by_role[k][role(name)].append(v)
+    for key in sorted(asked):
+        offered = sum(r.get(key, 0.0) for r in nodes.values())
+        if asked[key] > offered + 1e-9:
+            parts = ", ".join(_sum_of(role_, amounts) for role_, amounts in by_role[key].items())
+            none = "" if offered else f": no node offers {key}"
+            return (f"the job asks for {key}={asked[key]:g} in all ({parts}); the cluster has "
+                    f"{key}={offered:g}{none}")  # fmt: skip
+    # 2. one process bigger than any node
+    name = homeless[0]
+    request = requests[name]
+    for key, v in sorted(request.items()):
+        most = max((r.get(key, 0.0) for r in nodes.values()), default=0.0)
+        if v > most + 1e-9:
+            return f"{name} asks for {key}={v:g} on one node; the most any node has is {most:g}"
+    # 3. enough in all, but not on the same nodes at once
+    others = sorted((n for n, where in placed.items() if where is not None), key=_order)
+    many = "es" if len(homeless) > 1 else ""
+    return (f"{name} finds no node with {fmt(request)} free once {_names(others)} are placed "
+            f"({len(homeless)} process{many} without room)")  # fmt: skip
+
+
+def _sum_of(role_: str, amounts: list[float]) -> str:
+    if len(set(amounts)) == 1 and len(amounts) > 1:
+        return f"{role_} {len(amounts)} x {amounts[0]:g}"
+    return f"{role_} {sum(amounts):g}"
+
+
+def _names(names: list[str], most: int = 4) -> str:
+    if len(names) <= most:
+        return ", ".join(names) or "nothing"
+    return ", ".join(names[:most]) + f" and {len(names) - most} more"
+
+
+def live_nodes(nodes: list[dict]) -> dict[str, Resources]:
+    """`ray.nodes()` -> {node id: total resources} of the nodes that are alive."""
+    return {n["NodeID"]: {k: float(v) for k, v in n.get("Resources", {}).items()}
+            for n in nodes if n.get("Alive")}  # fmt: skip
