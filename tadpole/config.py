@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 import typing
 from typing import Any, Literal, TypeVar, get_args, get_origin
@@ -20,6 +21,19 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+_SAYS_DEFAULT = re.compile(r"\bunset\b|\bdefault:|\(default|%\(default\)")
+"""A help text that already says what the flag is when it is not given."""
+
+
+def _shows_default(help_text: str, default: Any, is_flag: bool) -> bool:
+    """Whether to append "(default: X)": each default is stated once. Not for a switch
+    (`--x/--no-x`), a None default (the help says what unset means, or nothing is set), or a
+    help text that already says it (`unset: ...`, `default: ...`)."""
+    if not help_text or is_flag or default is None:
+        return False
+    return _SAYS_DEFAULT.search(help_text) is None
 
 
 def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
@@ -54,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             kwargs["type"] = get_args(hint)[0]
         else:
             kwargs["type"] = hint
-        if kwargs["help"] and "action" not in kwargs:
+        if _shows_default(kwargs["help"], default, "action" in kwargs):
             kwargs["help"] += " (default: %(default)s)"
         parser.add_argument(_flag(f.name), dest=f.name, **kwargs)
 

@@ -128,7 +128,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--env", default="humanoid-stand", help="task to step")
     p.add_argument("--size", type=int, default=64, help="frame side in pixels")
     p.add_argument("--envs", type=int, nargs="+", default=[1, 4, 8], help="values of K")
-    p.add_argument("--quality", nargs="+", default=["fast", "paper"], choices=["fast", "paper"])
+    p.add_argument(
+        "--quality",
+        nargs="+",
+        default=["fast", "paper"],
+        choices=["fast", "paper"],
+        help="render qualities (default: %(default)s)",
+    )
     p.add_argument("--seconds", type=float, default=0.75, help="seconds per timed window")
     p.add_argument("--min-steps", type=int, default=3, help="lockstep steps per window, at least")
     p.add_argument("--rounds", type=int, default=3, help="alternating windows of each")

@@ -60,12 +60,37 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--clients", type=int, default=16)
-    p.add_argument("--latency-ms", type=float, default=20.0)
-    p.add_argument("--seconds", type=float, default=5.0)
+    p.add_argument(
+        "--clients",
+        type=int,
+        default=16,
+        help="concurrent clients, one frame per call (default: %(default)s)",
+    )
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        default=20.0,
+        help="mock model time per batch (default: %(default)s)",
+    )
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=5.0,
+        help="length of each measurement (default: %(default)s)",
+    )
     p.add_argument("--size", type=int, default=64, help="frame side in pixels")
-    p.add_argument("--max-batch", type=int, default=32)
-    p.add_argument("--max-delay-ms", type=float, default=5.0)
+    p.add_argument(
+        "--max-batch",
+        type=int,
+        default=32,
+        help="the batched server's --max-batch (vs 1) (default: %(default)s)",
+    )
+    p.add_argument(
+        "--max-delay-ms",
+        type=float,
+        default=5.0,
+        help="the server's --max-delay-ms (default: %(default)s)",
+    )
     p.add_argument(
         "--settle-ms",
         type=float,

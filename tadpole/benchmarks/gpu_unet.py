@@ -35,8 +35,19 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
-    p.add_argument("--iters", type=int, default=20)
+    p.add_argument(
+        "--batches",
+        type=int,
+        nargs="+",
+        default=[1, 8, 32],
+        help="batch sizes to time (default: %(default)s)",
+    )
+    p.add_argument(
+        "--iters",
+        type=int,
+        default=20,
+        help="timed UNet calls per batch size (default: %(default)s)",
+    )
     p.add_argument("--out", help="also write the figures as JSON here")
     a = p.parse_args(argv)
     import torch

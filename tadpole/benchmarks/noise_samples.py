@@ -19,7 +19,12 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--seeds", type=int, default=64)
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=64,
+        help="seeds the reward's spread is taken over (default: %(default)s)",
+    )
     p.add_argument("--model", help="diffusers folder (default: a fresh tiny model)")
     a = p.parse_args(argv)
 

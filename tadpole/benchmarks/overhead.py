@@ -20,8 +20,13 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--batch", type=int, default=32, help="frames per call (default: %(default)s)")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="alternating timed rounds of each (default: %(default)s)",
+    )
     p.add_argument("--calls", type=int, default=10, help="batches per timed round")
     p.add_argument("--size", type=int, default=64, help="frame side in pixels")
     p.add_argument("--model", help="diffusers folder (default: a fresh tiny model)")

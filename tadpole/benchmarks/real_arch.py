@@ -136,7 +136,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--modes", default="off,on", help="batch-invariant modes: off,on")
     parser.add_argument("--frames", type=int, default=2, help="frames in the batch (>= 2)")
     parser.add_argument("--model-dir", help="an existing real-width model folder to reuse")
-    parser.add_argument("--one", nargs=4, metavar=("MODEL", "FOLDER", "DTYPE", "MODE"))
+    parser.add_argument(
+        "--one",
+        nargs=4,
+        metavar=("MODEL", "FOLDER", "DTYPE", "MODE"),
+        help="internal: measure one combination in this process (the parent runs each so)",
+    )
     args = parser.parse_args(argv)
     if args.frames < 2:
         parser.error("--frames must be at least 2 (a batch to compare a lone frame with)")

@@ -50,8 +50,13 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--rev", required=True, help="the earlier revision, e.g. a60a62d~1")
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--batch", type=int, default=32, help="frames per call (default: %(default)s)")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=8,
+        help="alternating timed rounds of each (default: %(default)s)",
+    )
     p.add_argument("--model", help="diffusers folder (default: a fresh tiny model)")
     a = p.parse_args(argv)
 

@@ -165,7 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tadpole bench soak", description=__doc__)
     p.add_argument("--duration-s", type=float, default=600.0, help="how long the traffic runs")
     p.add_argument("--clients", type=int, default=64, help="client threads")
-    p.add_argument("--report-every-s", type=float, default=30.0)
+    p.add_argument(
+        "--report-every-s",
+        type=float,
+        default=30.0,
+        help="seconds between progress lines (default: %(default)s)",
+    )
     p.add_argument("--mock-latency-ms", type=float, default=5.0, help="mock model time per call")
     p.add_argument("--server-pythonpath", default=None, help="serve from this source tree")
     args = p.parse_args(argv)

@@ -212,8 +212,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stride", type=int, default=1, help="frames between windows (<= n)")
     p.add_argument("--frames", type=int, default=24, help="frames per episode")
     p.add_argument("--size", type=int, default=64, help="frame side in pixels")
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--scorer", choices=["diffusion", "mock"], default="diffusion")
+    p.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="episodes timed per window size (default: %(default)s)",
+    )
+    p.add_argument(
+        "--scorer",
+        choices=["diffusion", "mock"],
+        default="diffusion",
+        help="video scorer (default: %(default)s)",
+    )
     p.add_argument("--model", help="AnimateDiff folder (default: a fresh tiny model)")
     p.add_argument("--gpu", action="store_true", help="time an AnimateDiff-shaped UNet on CUDA")
     p.add_argument("--gpu-windows", type=int, nargs="+", default=[8], help="--gpu: window sizes")

@@ -76,7 +76,7 @@ class ServeConfig:
         default=3.0,
         metadata={
             "help": "after a model call, keep the next batch open at least this long, so the "
-            "clients just answered can join it (unset: off)"
+            "clients just answered can join it (0: off)"
         },
     )
     max_queue: int = field(
@@ -102,7 +102,8 @@ class ServeConfig:
         metadata={
             "help": "diffusion scorers: run every batch-sensitive op on fixed-shape pieces, so a "
             "frame's reward does not depend on its batch company (auto: on on CPU, where it "
-            "costs 3-5x; off on GPU)"
+            "cost 3.1x s/frame in float32 and 5.3x in bfloat16 on the real-width model; off "
+            "on GPU)"
         },
     )
     noise_range: tuple[int, int] = field(
