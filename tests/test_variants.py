@@ -328,3 +328,47 @@ def test_explicit_zero_weight_in_params_is_honoured_over_grpc_and_http(serve, fr
             assert both.json() == {"detail": "w_align is set both in params and in the older field"}
     finally:
         http.stop()
+
+
+@pytest.mark.parametrize("normalization", ["symlog", "direct", "symexp"])
+def test_normalization_param_gives_its_formula_over_grpc_and_http(serve, frames, normalization):
+    """RewardParams.normalization picks f in f(w1 align) + f(w2 rec); unset is symlog."""
+    from tadpole.server.reward import normalize_term
+
+    server = serve(scorer="mock")
+    http = HttpServer(create_app(lambda: server.core), "127.0.0.1", 0)
+    port = http.start()
+    seeds = list(range(40, 48))
+    direct = MockScorer().score([job(frames, seeds)])[0]
+    a, r = torch.from_numpy(direct.align).double(), torch.from_numpy(direct.rec).double()
+    f = {  # the formulas, written out
+        "symlog": lambda v: torch.sign(v) * torch.log1p(v.abs()),
+        "direct": lambda v: v,
+        "symexp": lambda v: torch.sign(v) * torch.expm1(v.abs()),
+    }[normalization]
+    expected = (f(2000.0 * a) + f(200.0 * r)).numpy()
+    torch.testing.assert_close(normalize_term(2000.0 * a, normalization), f(2000.0 * a))
+    try:
+        params = reward_pb2.RewardParams(normalization=normalization)
+        over_grpc = _grpc(server, frames, seeds=seeds, params=params)
+        np.testing.assert_allclose(over_grpc.rewards, expected, rtol=1e-4, atol=1e-5)
+        body = {
+            "prompt": PROMPT,
+            "frames": base64.b64encode(frames.tobytes()).decode(),
+            "shape": list(frames.shape),
+            "seeds": seeds,
+            "params": {"normalization": normalization},
+        }
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            over_http = client.post("/v1/score", json=body)
+            assert over_http.status_code == 200, over_http.text
+            np.testing.assert_allclose(over_http.json()["rewards"], expected, rtol=1e-4, atol=1e-5)
+            refused = client.post("/v1/score", json={**body, "params": {"normalization": "minmax"}})
+            assert refused.status_code == 422
+            assert "needs running statistics" in refused.json()["detail"]
+    finally:
+        http.stop()
+    unset = _grpc(server, frames, seeds=seeds)
+    np.testing.assert_allclose(unset.rewards, direct.reward, rtol=1e-6)  # symlog by default
+    with pytest.raises(grpc.RpcError, match="normalization must be one of symlog, direct, symexp"):
+        _grpc(server, frames, seeds=seeds, params=reward_pb2.RewardParams(normalization="log"))

@@ -19,9 +19,17 @@ from typing import Any
 import numpy as np
 
 from tadpole.common.status import InvalidRequest as InvalidRequest
-from tadpole.server.reward import DEFAULT_VARIANT, VARIANTS, W_ALIGN, W_REC, RewardVariant
-from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
 from tadpole.common.wire import WireError, decode_frames
+from tadpole.server.reward import (
+    DEFAULT_NORMALIZATION,
+    DEFAULT_VARIANT,
+    TERM_NORMALIZATIONS,
+    VARIANTS,
+    W_ALIGN,
+    W_REC,
+    RewardVariant,
+)
+from tadpole.server.scorer import NOISE_RANGE_IMAGE, ScoreJob
 
 MAX_WEIGHT = 1e6
 """Largest accepted w_align / w_rec."""
@@ -53,6 +61,8 @@ class RewardParams:
     variant: RewardVariant = DEFAULT_VARIANT
     negative_prompt: str | None = None
     """As a default: for contrastive requests that send none."""
+    normalization: str = DEFAULT_NORMALIZATION
+    """The pointwise f of each weighted term (`tadpole.server.reward.normalize_term`)."""
 
 
 Defaults = RewardParams
@@ -97,6 +107,20 @@ def _check_variant(
     return chosen, None
 
 
+def _check_normalization(normalization: str | None, defaults: Defaults) -> str:
+    chosen = normalization or defaults.normalization
+    if chosen in ("minmax", "standardize"):
+        raise InvalidRequest(
+            f"normalization {chosen!r} needs running statistics: ask the server for 'direct' "
+            "and let the learner rescale (reward_norm)"
+        )
+    if chosen not in TERM_NORMALIZATIONS:
+        raise InvalidRequest(
+            f"normalization must be one of {', '.join(TERM_NORMALIZATIONS)}; got {chosen!r}"
+        )
+    return chosen
+
+
 def parse_reward_params(
     *,
     noise_range: tuple[int, int] | None,
@@ -108,6 +132,7 @@ def parse_reward_params(
     limits: Limits,
     defaults: Defaults,
     num_train_timesteps: int,
+    normalization: str | None = None,
 ) -> RewardParams:
     """Plain reward-parameter values -> RewardParams, or InvalidRequest with the reason.
 
@@ -135,6 +160,7 @@ def parse_reward_params(
         noise_samples=int(noise_samples),
         variant=chosen,
         negative_prompt=negative,
+        normalization=_check_normalization(normalization, defaults),
     )
 
 
@@ -176,6 +202,7 @@ def _plain_reward_values(m: Any) -> dict[str, Any]:
         "noise_samples": int(m.noise_samples) if "noise_samples" in fields else 0,
         "variant": (m.variant or None) if "variant" in fields else None,
         "negative_prompt": (m.negative_prompt or None) if "negative_prompt" in fields else None,
+        "normalization": (m.normalization or None) if "normalization" in fields else None,
     }
 
 
@@ -195,6 +222,7 @@ def parse_score_request(
     variant: str | None = None,
     negative_prompt: str | None = None,
     timestep_seeds: Sequence[int] = (),
+    normalization: str | None = None,
 ) -> ScoreJob:
     """Plain request values -> a validated ScoreJob, or InvalidRequest with the reason.
 
@@ -212,6 +240,7 @@ def parse_score_request(
         limits=limits,
         defaults=defaults,
         num_train_timesteps=num_train_timesteps,
+        normalization=normalization,
     )
     try:
         batch = decode_frames(

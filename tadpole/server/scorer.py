@@ -60,6 +60,8 @@ class ScoreJob:
     """How align and rec become the reward (`tadpole.server.reward.variant_reward`)."""
     negative_prompt: str | None = None
     """The contrastive variant's other prompt; only that variant takes one."""
+    normalization: str = "symlog"
+    """The pointwise f of each weighted term: symlog, direct or symexp (`reward.normalize_term`)."""
     timestep_seeds: np.ndarray | None = None
     """(W,) uint64, one per window: its K noise levels come from this seed instead of its seed
     in `seeds` (its source noise does not); windows that share one share their noise levels (one
@@ -451,7 +453,10 @@ def split_terms(
             if rec_negative is None:
                 raise ValueError("a contrastive job needs the scorer's rec_negative")
             r_neg = _window_mean(rec_negative[start:stop], w, k, n)
-        reward = variant_reward(job.variant, a, r, r_neg, w_align=job.w_align, w_rec=job.w_rec)
+        reward = variant_reward(
+            job.variant, a, r, r_neg, w_align=job.w_align, w_rec=job.w_rec,
+            normalization=job.normalization,
+        )  # fmt: skip
         out.append(
             FrameTerms(
                 reward=reward.float().cpu().numpy(),

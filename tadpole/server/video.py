@@ -174,6 +174,7 @@ def score_episode(
     noise_samples: int = 1,
     variant: RewardVariant = DEFAULT_VARIANT,
     negative_prompt: str | None = None,
+    normalization: str = "symlog",
     alignment: Alignment = "step",
     noise_level: str = "episode",
     reencode: bool = False,
@@ -198,6 +199,7 @@ def score_episode(
         "noise_samples": noise_samples,
         "variant": variant,
         "negative_prompt": negative_prompt,
+        "normalization": normalization,
         "timestep_seeds": None if t_seed is None else np.array([t_seed], np.uint64),
     }
     windows = window_schedule(t_len, n, stride)
@@ -245,6 +247,7 @@ def score_episode(
         w_rec=w_rec,
         variant=variant,
         alignment=alignment,
+        normalization=normalization,
     )
     for _ in range(t_len):
         agg.add_frame()

@@ -108,6 +108,8 @@ class SessionParams:
     noise_samples: int = 1
     variant: RewardVariant = DEFAULT_VARIANT
     negative_prompt: str | None = None
+    normalization: str = "symlog"
+    """The pointwise f of each weighted term: symlog, direct or symexp."""
     alignment: Alignment = "step"
     """Which frame is which step (`tadpole.server.windows`); "step" when a start names none."""
     noise_level: str = "episode"
@@ -123,6 +125,7 @@ class SessionParams:
             "noise_samples": self.noise_samples,
             "variant": self.variant,
             "negative_prompt": self.negative_prompt,
+            "normalization": self.normalization,
         }
 
 
@@ -185,6 +188,7 @@ class SessionStore:
                     w_rec=params.w_rec,
                     variant=params.variant,
                     alignment=params.alignment,
+                    normalization=params.normalization,
                 ),
                 latents=deque(maxlen=params.n),
                 last_active=self.clock(),
@@ -812,6 +816,7 @@ def _started(p: SessionParams) -> video_pb2.VideoStarted:
             noise_samples=p.noise_samples,
             variant=p.variant,
             negative_prompt=p.negative_prompt or "",
+            normalization=p.normalization,
         ),
         alignment=p.alignment,
         noise_level=p.noise_level,

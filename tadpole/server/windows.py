@@ -96,6 +96,7 @@ class SlidingWindowReward:
         w_rec: float = W_REC,
         variant: RewardVariant = DEFAULT_VARIANT,
         alignment: Alignment = DEFAULT_ALIGNMENT,
+        normalization: str = "symlog",
     ):
         check_window_params(n, stride, episode_length)
         if alignment not in ALIGNMENTS:
@@ -107,6 +108,8 @@ class SlidingWindowReward:
         self.w_align = w_align
         self.w_rec = w_rec
         self.variant: RewardVariant = variant
+        self.normalization = normalization
+        """The pointwise f of each weighted term (`tadpole.server.reward.normalize_term`)."""
         self.alignment: Alignment = alignment
         self.offset = 1 if alignment == "reset" else 0
         """Frames before step 0's frame (the reset frame o_0, or none)."""
@@ -211,8 +214,9 @@ class SlidingWindowReward:
             None if rec_negative is None else torch.as_tensor(np.asarray(rec_negative, np.float64))
         )
         rewards = variant_reward(
-            self.variant, a, r, neg, w_align=self.w_align, w_rec=self.w_rec
-        ).tolist()  # (length,) by position
+            self.variant, a, r, neg, w_align=self.w_align, w_rec=self.w_rec,
+            normalization=self.normalization,
+        ).tolist()  # (length,) by position  # fmt: skip
         self._pending.remove(window)
         for pos, k in enumerate(range(window.start, window.stop)):
             self._sums[k] += rewards[pos]

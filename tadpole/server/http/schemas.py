@@ -54,6 +54,7 @@ class RewardParams(_Strict):
     noise_samples: UInt32 = 0
     variant: str | None = None
     negative_prompt: str | None = None
+    normalization: str | None = None
 
     def values(self) -> dict[str, Any]:
         nr = self.noise_range
@@ -64,6 +65,7 @@ class RewardParams(_Strict):
             "noise_samples": self.noise_samples,
             "variant": self.variant or None,
             "negative_prompt": self.negative_prompt or None,
+            "normalization": self.normalization or None,
         }
 
 
