@@ -258,13 +258,13 @@ def serve(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise Refused(str(e)) from None
         listeners.append(start_metrics(config, metrics))
+        http = start_http(config, server, metrics)  # before gRPC: /metrics is up by SERVING
+        listeners.append(http)
         try:
             port = server.start()
         except OSError as e:
             raise Refused(str(e)) from None
         _banner(config, port, threads)
-        http = start_http(config, server, metrics)
-        listeners.append(http)
         say(f"Prometheus metrics {_metrics_line(config, listeners[0], http)}")
         if config.port_file:
             _write_port_file(config.port_file, port)
