@@ -7,6 +7,8 @@ test_package.py checks a real one).
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
 
@@ -92,3 +94,65 @@ def test_a_command_whose_extra_is_missing_says_which_to_install(argv, extra, tmp
     assert "Traceback" not in out.stderr
     assert out.stderr.count("\n") == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def _entries(help_text: str) -> list[str]:
+    """Each option's entry in a --help text, joined to one line."""
+    options = help_text.split("options:", 1)[-1]
+    return [" ".join(e.split()) for e in re.split(r"\n  (?=-)", options) if e.strip()]
+
+
+@pytest.mark.parametrize("command", ["serve", "score", "make-tiny-model", *DELEGATED])
+def test_help_states_each_default_once(command):
+    """No "(default: None)", and no "(default: X)" after a text that already says what the
+    flag is when unset (`unset: ...`, `default: ...`)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "tadpole", command, "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert out.returncode == 0, out.stderr
+    for entry in _entries(out.stdout):
+        assert "(default: None)" not in entry, entry
+        stated = len(re.findall(r"\(default: ", entry))
+        said = re.search(r"\bunset\b|\bdefault:", entry.replace("(default: ", ""))
+        assert stated + bool(said) <= 1, entry
+
+
+BENCH_HELP = """
+import contextlib, io, json, sys
+from tadpole.benchmarks import BENCHMARKS, run
+texts = {}
+for name in BENCHMARKS:
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        try:
+            run(name, ["--help"])
+        except SystemExit:
+            pass
+    texts[name] = buffer.getvalue()
+print(json.dumps(texts))
+"""
+
+
+def test_every_bench_option_has_help():
+    import json
+
+    out = subprocess.run(
+        [sys.executable, "-c", BENCH_HELP],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert out.returncode == 0, out.stderr
+    for name, text in json.loads(out.stdout).items():
+        assert "usage:" in text, name
+        for entry in _entries(text):
+            flag = entry.split(" ")[0]
+            words = entry.split(" ")
+            # "--flag METAVAR help...": an entry with help has words past the flag's metavars
+            described = [w for w in words[1:] if not w.isupper() and not w.startswith("{")]
+            assert described, f"tadpole bench {name}: {flag} has no help"
