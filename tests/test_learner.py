@@ -164,6 +164,41 @@ def test_training_runs_once_seeded_and_a_restart_resumes_from_checkpoint_and_log
     assert not put(stub, episode("a", 3)).duplicate
 
 
+@pytest.mark.parametrize("norm", ["minmax", "standardize"])
+def test_reward_norm_rescales_text_rewards_with_run_statistics_saved_with_checkpoints(
+    learner, norm
+):
+    """The replay trains on f(text reward) + bonus, f the empirical normalisation over the run's
+    statistics so far (the formula, written out); a restart restores them from the checkpoint."""
+    server, stub = learner(train=False, reward_norm=norm)
+    eps = [episode("a", i) for i in range(3)]
+    eps[1].success[-3:] = True  # a success bonus, kept as it is
+    eps[1].reward[-3:] += 2.0
+    seen: list[np.ndarray] = []
+    stored = []
+    for ep in eps:
+        put(stub, ep)
+        seen.append(ep.text_reward.astype(np.float64))
+        every = np.concatenate(seen)
+        if norm == "minmax":
+            lo, hi = every.min(), every.max()
+            expected = 2 * (ep.text_reward - lo) / (hi - lo) - 1
+        else:
+            expected = (ep.text_reward - every.mean()) / every.std()
+        stored.append(expected + (ep.reward - ep.text_reward))
+    rewards = server.learner.replay._reward[: server.learner.replay.num_steps].cpu().numpy()
+    np.testing.assert_allclose(rewards, np.concatenate(stored), rtol=1e-5, atol=1e-5)
+    stats = server.learner.reward_stats.state()
+    server.stop()  # final checkpoint
+    from tadpole.learner.process import latest_checkpoint
+
+    ckpt = latest_checkpoint(server.learner.run_dir)
+    assert ckpt is not None
+    assert json.loads((ckpt / "learner.json").read_text())["reward_stats"] == pytest.approx(stats)
+    again, _ = learner(train=False, reward_norm=norm)
+    assert again.learner.reward_stats.state() == pytest.approx(stats)
+
+
 def test_overrides_are_typed_and_checked():
     from tadpole.learner.config import PRESETS
 

@@ -15,7 +15,7 @@ import argparse
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from tadpole.config import ArgumentParser, add_arguments
 
@@ -318,6 +318,15 @@ class LearnConfig:
     )
     checkpoint_every: int = field(
         default=5000, metadata={"help": "write a checkpoint every this many env steps"}
+    )
+    reward_norm: Literal["none", "minmax", "standardize"] = field(
+        default="none",
+        metadata={
+            "help": "rescale each training episode's text reward with running statistics of "
+            "the run (saved with checkpoints): minmax into [-1, 1], standardize to mean 0 std "
+            "1; the paper's empirical normalisations, meant for a server asked for "
+            "normalization 'direct' (none: the rewards as the actors sent them)"
+        },
     )
     publish_every: int = field(
         default=100, metadata={"help": "publish policy weights every N updates (GetWeights)"}

@@ -66,6 +66,7 @@ from tadpole.learner.replay import ReplayBuffer
 from tadpole.learner.tdmpc import TDMPC, load_checkpoint, save_checkpoint
 from tadpole.learner.validate import EpisodeCheck
 from tadpole.protos import learner_pb2, learner_pb2_grpc
+from tadpole.server.reward import RewardStats
 
 log = logging.getLogger(__name__)
 
@@ -203,6 +204,8 @@ class Learner:
         self._plan_generator = torch.Generator(device=self.device).manual_seed(config.seed + 2)
         self._planner = self.agent.planner(self._plan_generator)
         self._rng = np.random.default_rng(config.seed + 7919)
+        self.reward_stats = RewardStats()
+        """The run's text-reward statistics, for `reward_norm` (in every checkpoint)."""
         self._plans: dict[tuple[str, int], torch.Tensor] = {}
         self.env_steps = 0
         self.acted_steps = 0  # training Act rows served: the actors' env steps as they step
@@ -277,6 +280,8 @@ class Learner:
         self.updates = int(meta["updates"])
         self._ckpt_steps = int(meta["env_steps"])
         self._rng.bit_generator.state = meta["act_rng"]
+        if "reward_stats" in meta:
+            self.reward_stats = RewardStats.from_state(meta["reward_stats"])
         if "plan_generator" in meta:
             state = torch.tensor(meta["plan_generator"], dtype=torch.uint8)
             self._plan_generator.set_state(state)
@@ -302,6 +307,7 @@ class Learner:
                 "train_steps": self.cfg.train_steps,  # the budget the replay was filled under
                 "act_rng": self._rng.bit_generator.state,
                 "plan_generator": self._plan_generator.get_state().tolist(),
+                "reward_stats": self.reward_stats.state(),
                 "time": time.time(),
             }
             _write_synced(tmp / "learner.json", json.dumps(meta) + "\n")
@@ -338,9 +344,19 @@ class Learner:
             self.past_budget += 1
             return
         ep = fitted
-        self.replay.add_episode(ep.obs, ep.action, ep.reward)
+        self.replay.add_episode(ep.obs, ep.action, self._normalized_reward(ep))
         self.env_steps += ep.steps
         self.train_episodes += 1
+
+    def _normalized_reward(self, ep: Episode) -> np.ndarray:
+        """The reward the replay trains on: the episode's, or with `reward_norm` its text
+        reward rescaled by the run's statistics (this episode's included) plus its bonus."""
+        norm = self.config.reward_norm
+        if norm == "none":
+            return ep.reward
+        self.reward_stats.update(ep.text_reward)
+        bonus = ep.reward.astype(np.float64) - ep.text_reward  # success bonus per step
+        return (self.reward_stats.apply(ep.text_reward, norm) + bonus).astype(np.float32)
 
     def put_episode(self, ep: Episode) -> tuple[bool, bool]:
         """Check `ep` (`EpisodeCheck`: EpisodeError, nothing stored), store it durably, then
