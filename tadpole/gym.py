@@ -31,13 +31,18 @@ import math
 from collections.abc import Mapping
 from typing import Any, Literal, SupportsFloat
 
-import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from PIL import Image
 
+from tadpole.common.extras import require
 from tadpole.common.scoring import FrameScorer, RewardResult
 from tadpole.common.seeds import frame_seed, timestep_seed, video_seed
+
+try:
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+except ModuleNotFoundError as e:  # one line: which extra installs it
+    raise require(e, "tadpole.gym", "gym") from None
 
 Mode = Literal["replace", "add"]
 NoiseLevel = Literal["episode", "frame"]

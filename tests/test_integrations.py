@@ -262,6 +262,7 @@ except ModuleNotFoundError as e:
     [
         ("gymnasium", "from tadpole.client import TadpoleReward", "gym"),
         ("gymnasium", "from tadpole.client import TadpoleVectorReward", "gym"),
+        ("gymnasium", "import tadpole.gym", "gym"),
         ("stable_baselines3", "import tadpole.integrations.sb3", "sb3"),
         ("gymnasium", "import tadpole.integrations.sb3", "sb3"),
         ("ray", "import tadpole.integrations.rllib", "rllib"),

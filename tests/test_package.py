@@ -25,6 +25,7 @@ from PIL import Image
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 SKIP = {".git", ".venv", "build", "dist", "runs", ".pytest_cache", ".mypy_cache", ".ruff_cache"}
 
 
@@ -44,9 +45,18 @@ def run(cmd: list[str], **kwargs) -> subprocess.CompletedProcess[str]:
     return out
 
 
+def readme_wheel() -> str:
+    """The wheel the README's install section says `make wheel` builds (dist/...whl)."""
+    import re
+
+    (name,) = set(re.findall(r"dist/(tadpole_rl-[\w.]+-py3-none-any\.whl)", README.read_text()))
+    return name
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
-    """`pip wheel . --no-deps` on a copy of the tree, as `pip install .` or a release would."""
+    """`make wheel`, as the README says, on a copy of the tree (pip builds it without the
+    network here: --no-build-isolation, with this venv's setuptools and grpcio-tools)."""
     base = tmp_path_factory.mktemp("wheel")
     src = base / "src"
     shutil.copytree(ROOT, src, ignore=_ignore)
@@ -54,20 +64,17 @@ def wheel(tmp_path_factory) -> Path:
         stub.unlink()  # generated at build time by setup.py, never shipped from the tree
     run(
         [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
+            "make",
+            "-C",
             str(src),
-            "--no-deps",
-            "--no-build-isolation",
-            "-q",
-            "-w",
-            str(base / "dist"),
-        ],  # fmt: skip
+            "wheel",
+            f"PY={sys.executable}",
+            "WHEEL_FLAGS=--no-build-isolation",
+        ],
         timeout=600,
     )
-    (whl,) = (base / "dist").glob("tadpole_rl-*.whl")
+    (whl,) = (src / "dist").glob("tadpole_rl-*.whl")
+    assert whl.name == readme_wheel()  # the file the README tells users to install
     return whl
 
 
@@ -93,10 +100,31 @@ def test_core_install_runs_the_client_cli_without_torch(wheel, tmp_path):
     probe = "import importlib.util as u; print([m for m in ('torch', 'diffusers', 'mujoco', " \
         "'gymnasium') if u.find_spec(m)])"  # fmt: skip
     assert run([str(bin_ / "python"), "-c", probe]).stdout.strip() == "[]"
-    pick = "from tadpole.job.plan import RunConfig as R, choose_scorer as c; print(c(R(), False)[1])"
+    pick = (
+        "from tadpole.job.plan import RunConfig as R, choose_scorer as c; print(c(R(), False)[1])"
+    )
     toy = Path(run([str(bin_ / "python"), "-c", pick], cwd=tmp_path).stdout.strip())
     assert toy.is_relative_to(tmp_path / "venv")  # the wheel's copy of the shipped toy model
     assert (toy / "unet" / "diffusion_pytorch_model.safetensors").exists()
+    served = (  # `tadpole serve --model toy-cartpole`'s settings, from the wheel
+        "from tadpole.common.serve_config import ServeConfig as S; "
+        "c = S(scorer='diffusion', model='toy-cartpole'); print(c.variant, c.negative_prompt)"
+    )
+    out = run([str(bin_ / "python"), "-c", served], cwd=tmp_path).stdout.strip()
+    assert out == "contrastive a pole hanging down"
+    for statement, extra in [
+        ("from tadpole.client import TadpoleReward", "gym"),
+        ("import tadpole.integrations.sb3", "sb3"),
+        ("import tadpole.integrations.rllib", "rllib"),
+        ("import tadpole.integrations.envs", "sim"),
+    ]:  # no gymnasium, SB3 or Ray in this venv: one line each, with the command
+        missing = subprocess.run(
+            [str(bin_ / "python"), "-c", statement], capture_output=True, text=True, cwd=tmp_path
+        )
+        assert missing.returncode == 1
+        last = missing.stderr.strip().splitlines()[-1]
+        assert last.startswith("tadpole.common.extras.MissingExtra: "), missing.stderr
+        assert f"needs the {extra!r} extra" in last and f"tadpole-rl[{extra}]" in last
 
     user = tmp_path / "user"  # outside the source tree, as a user would be
     user.mkdir()
@@ -204,6 +232,15 @@ def test_all_extras_run_finds_the_shipped_toy_model(wheel, tmp_path):
     installed = Path(site.strip()).parent
     assert installed.is_relative_to(tmp_path / "venv")  # the wheel's copy, not the source tree
     toy = installed / "models" / "toy-cartpole"
+    by_name = run(  # `--model toy-cartpole` from a wheel install: the packaged folder
+        [
+            str(bin_ / "python"),
+            "-c",
+            "from tadpole.server.models import resolve_model_dir as r; print(r('toy-cartpole'))",
+        ],
+        cwd=user,
+    ).stdout.strip()
+    assert Path(by_name) == toy
     assert f"tadpole run: scorer diffusion ({toy}): the project's toy cartpole model" in out.stdout
     assert (user / "r" / "metrics.csv").exists()
     assert "training and 1 evaluation episodes" in out.stdout
