@@ -372,3 +372,15 @@ def test_normalization_param_gives_its_formula_over_grpc_and_http(serve, frames,
     np.testing.assert_allclose(unset.rewards, direct.reward, rtol=1e-6)  # symlog by default
     with pytest.raises(grpc.RpcError, match="normalization must be one of symlog, direct, symexp"):
         _grpc(server, frames, seeds=seeds, params=reward_pb2.RewardParams(normalization="log"))
+
+
+def test_server_default_normalization_is_applied_to_requests_that_name_none(serve, frames):
+    server = serve(scorer="mock", normalization="direct")
+    seeds = list(range(8))
+    terms = MockScorer().score([job(frames, seeds)])[0]
+    expected = 2000.0 * terms.align.astype(np.float64) + 200.0 * terms.rec
+    np.testing.assert_allclose(_grpc(server, frames, seeds=seeds).rewards, expected, rtol=1e-4)
+    named = _grpc(
+        server, frames, seeds=seeds, params=reward_pb2.RewardParams(normalization="symlog")
+    )
+    np.testing.assert_allclose(named.rewards, terms.reward, rtol=1e-6)

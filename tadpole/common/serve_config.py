@@ -133,6 +133,13 @@ class ServeConfig:
         default=None,
         metadata={"help": "default negative prompt for contrastive requests that send none"},
     )
+    normalization: Literal["symlog", "direct", "symexp"] = field(
+        default="symlog",
+        metadata={
+            "help": "default reward normalisation f in f(w1*align) + f(w2*rec): symlog (the "
+            "paper's), direct (none) or symexp; requests may name their own"
+        },
+    )
     max_request_frames: int = field(default=256, metadata={"help": "frames per request"})
     max_frame_side: int = field(default=2048, metadata={"help": "pixels per frame side"})
     max_message_mb: float = field(default=64.0, metadata={"help": "largest gRPC message, MiB"})
@@ -255,6 +262,7 @@ class ServeConfig:
             noise_samples=self.noise_samples,
             variant=self.variant,
             negative_prompt=self.negative_prompt,
+            normalization=self.normalization,
         )
 
     @property
