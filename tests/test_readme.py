@@ -184,3 +184,73 @@ def test_the_run_example_says_it_ends_within_seeding(tmp_path):
     for line in expected.splitlines():
         assert line in lines, f"{line!r} not in:\n{got}"
     assert (tmp_path / "runs" / "humanoid-demo" / "metrics.csv").exists()
+
+
+def _commands(text: str, program: str) -> list[list[str]]:
+    """Every `PROGRAM ...` command line in the README's bash blocks, as argv (comments,
+    continuations, `&`, `&&`, `;` and pipes handled by a shell-like tokenizer)."""
+    import shlex
+
+    found = []
+    for block in re.findall(r"```bash\n(.*?)\n```", text, re.S):
+        for line in re.sub(r"\\\n\s*", " ", block).splitlines():
+            lexer = shlex.shlex(line, posix=True, punctuation_chars=True)
+            lexer.whitespace_split = True
+            command: list[str] = []
+            for token in [*lexer, ";"]:
+                if token in ("&", "&&", ";", "|", "||"):
+                    if command[:1] == [program]:
+                        found.append(command[1:])
+                    command = []
+                else:
+                    command.append(token)
+    return found
+
+
+def _parse(argv: list[str]) -> None:
+    """Parse `tadpole ARGV` as the CLI does, without running it (SystemExit on a bad flag)."""
+    import importlib
+
+    from tadpole.cli import DELEGATED, build_parser
+
+    if argv and argv[0] in DELEGATED:
+        parser_module, _, parser_fn = DELEGATED[argv[0]][1].partition(":")
+        getattr(importlib.import_module(parser_module), parser_fn)().parse_args(argv[1:])
+    else:
+        build_parser().parse_args(argv)
+
+
+def test_every_tadpole_command_the_readme_shows_parses():
+    """Every `tadpole ...` line in the README and docs/ (examples or not) names a real
+    subcommand with flags it takes: a renamed flag cannot linger in the docs."""
+    for doc in [README, *sorted((ROOT / "docs").glob("*.md"))]:
+        commands = _commands(doc.read_text(), "tadpole")
+        assert doc != README or len(commands) > 10
+        for argv in commands:
+            try:
+                _parse(argv)
+            except SystemExit as e:
+                if e.code == 0 and "--help" in argv:  # help printed: the command exists
+                    continue
+                raise AssertionError(
+                    f"{doc.name}: tadpole {' '.join(argv)}: refused ({e.code})"
+                ) from None
+
+
+def test_the_install_section_starts_with_a_command_that_works_from_a_clone():
+    """No release on PyPI: the first command installs the clone; the wheel is `make wheel`'s
+    (tests/test_package.py builds and installs it)."""
+    import tomllib
+
+    install = README.read_text().split("\n## Install\n", 1)[1].split("\n## ", 1)[0]
+    first = re.search(r"```bash\n(.*?)\n```", install, re.S)
+    assert first is not None
+    assert first.group(1).split("#")[0].strip() == "pip install ."
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert "make wheel  " in install and f"dist/tadpole_rl-{version}-py3-none-any.whl" in install
+    assert "wheel:" in (ROOT / "Makefile").read_text()
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    table = re.findall(r"^\| `([\w-]+)` \|", install, re.M)
+    assert sorted(table) == sorted(extras)  # the table lists every extra, and only those
