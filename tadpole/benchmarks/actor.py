@@ -25,7 +25,6 @@ import sys
 import tempfile
 import threading
 import time
-from concurrent import futures
 
 import numpy as np
 
@@ -34,9 +33,9 @@ _TICKER = "import time\nwhile True:\n    time.sleep(0.0002)"
 
 def _random_learner_server(obs_dim: int, action_dim: int, task: str):
     """A gRPC LearnerService on a free loopback port that answers random actions."""
-    import grpc
-
     from tadpole.protos import learner_pb2, learner_pb2_grpc
+
+    SERVICE = learner_pb2.DESCRIPTOR.services_by_name["LearnerService"].full_name
 
     class RandomLearner(learner_pb2_grpc.LearnerServiceServicer):
         """A stand-in for the learner: uniform random actions, episodes acknowledged and
@@ -62,11 +61,15 @@ def _random_learner_server(obs_dim: int, action_dim: int, task: str):
         def PutEpisode(self, request, context):
             return learner_pb2.EpisodeAck(actor_id=request.actor_id, episode=request.episode)
 
-    server = grpc.server(futures.ThreadPoolExecutor(4))
-    learner_pb2_grpc.add_LearnerServiceServicer_to_server(RandomLearner(), server)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    return server, f"127.0.0.1:{port}"
+    from tadpole.common.grpc_server import GrpcServer
+    from tadpole.common.transport import Slots
+
+    built = GrpcServer(
+        host="127.0.0.1", port=0, guarded=(SERVICE,), work=Slots("learner calls", 4), quick=2
+    )
+    learner_pb2_grpc.add_LearnerServiceServicer_to_server(RandomLearner(), built.grpc)
+    port = built.start()
+    return built.grpc, f"127.0.0.1:{port}"
 
 
 def _rate(marks: list[tuple[float, int]]) -> float:

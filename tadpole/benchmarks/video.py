@@ -18,22 +18,27 @@ import json
 import statistics
 import tempfile
 import time
-from concurrent import futures
 from functools import partial
 
 
 def _serve(scorer, n_max: int):
     """A real gRPC server on port 0 with only the video service; (server, address, core)."""
-    import grpc
-
-    from tadpole.server.video_service import ServeConfig, VideoCore, add_video_service
+    from tadpole.common.grpc_server import GrpcServer
+    from tadpole.common.transport import Slots
+    from tadpole.server.video_service import (
+        VIDEO_SERVICE_NAME,
+        ServeConfig,
+        VideoCore,
+        add_video_service,
+    )
 
     core = VideoCore(scorer, ServeConfig(video_max_window=n_max, max_delay_ms=1.0))
-    server = grpc.server(futures.ThreadPoolExecutor(8))
-    add_video_service(server, lambda: core)
-    port = server.add_insecure_port("127.0.0.1:0")
-    server.start()
-    return server, f"127.0.0.1:{port}", core
+    built = GrpcServer(
+        host="127.0.0.1", port=0, guarded=(VIDEO_SERVICE_NAME,), work=Slots("streams", 8), quick=2
+    )
+    add_video_service(built.grpc, lambda: core)
+    port = built.start()
+    return built.grpc, f"127.0.0.1:{port}", core
 
 
 def _counts(core) -> tuple[int, int, int]:
