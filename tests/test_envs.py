@@ -230,6 +230,43 @@ def test_grass_tile_is_the_authors_1_35_m(name: str) -> None:
         env.close()
 
 
+def test_a_given_sky_image_appears_in_the_rendered_sky(tmp_path) -> None:
+    """A user's skybox PNG (e.g. the authors' skybox.png) replaces the procedural sky; the env
+    says which sky it has; bad files are refused with the reason."""
+    from PIL import Image
+
+    sky = np.zeros((300, 400, 3), np.uint8)  # 4 x 3 faces of 100 px
+    sky[...] = (255, 0, 255)  # magenta: no procedural sky has it
+    path = tmp_path / "sky.png"
+    Image.fromarray(sky).save(path)
+    env = envs.make_env("humanoid-walk", render_size=96, render_quality="fast", sky=path)
+    plain = envs.make_env("humanoid-walk", render_size=96, render_quality="fast")
+    try:
+        env.reset(seed=1)
+        plain.reset(seed=1)
+        top, plain_top = env.render()[:12].astype(int), plain.render()[:12].astype(int)
+        assert np.abs(top - (255, 0, 255)).max() <= 2  # the sky band is the image's colour
+        assert np.abs(plain_top - (255, 0, 255)).mean() > 100
+        bottom = env.render()[-12:].astype(int)
+        np.testing.assert_array_equal(bottom, plain.render()[-12:])  # the grass is unchanged
+        assert env.sky.startswith(f"file {path.resolve()} (sha256 ")
+        assert plain.sky == textures.PROCEDURAL_SKY
+    finally:
+        env.close()
+        plain.close()
+    Image.fromarray(sky[:, :300]).save(tmp_path / "square.png")
+    (tmp_path / "sky.jpg").write_bytes(b"not a png")
+    cases = {
+        "is not a PNG file": ("humanoid-walk", tmp_path / "sky.jpg"),
+        "is 300x300; a skybox is 4 x 3 square faces": ("humanoid-walk", tmp_path / "square.png"),
+        "No such file": ("dog-trot", tmp_path / "missing.png"),
+        "a sky image is for the Humanoid and Dog scenes": ("mw-door-open", path),
+    }
+    for message, (task, file) in cases.items():
+        with pytest.raises(ValueError, match=message):
+            envs.make_env(task, render_size=16, render_quality="fast", sky=file)
+
+
 def test_gt_reward_is_the_unchanged_suite_reward() -> None:
     from dm_control.suite import humanoid
 

@@ -244,8 +244,9 @@ _DOG_CAMERA_XYAXES = "1 0.1 0 0 0.6 1"
 _DOG_AZIMUTH = 4.4  # radians; fixed heading: the dog faces (almost) the camera
 
 
-def _restyle_scene(root: Any) -> None:
-    """Swaps the suite's checker floor and gradient sky for grass and a blue skybox (in place)."""
+def _restyle_scene(root: Any, sky_file: str = textures.SKY_FILE) -> None:
+    """Swaps the suite's checker floor and gradient sky for grass and a blue skybox (in place);
+    ``sky_file`` names the skybox asset (the procedural one, or a user's image)."""
     from dm_control.utils import xml_tools
     from lxml import etree
 
@@ -258,7 +259,7 @@ def _restyle_scene(root: Any) -> None:
         "texture",
         name="tadpole_sky",
         type="skybox",
-        file=textures.SKY_FILE,
+        file=sky_file,
         gridsize=textures.SKY_GRIDSIZE,
         gridlayout=textures.SKY_GRIDLAYOUT,
     )
@@ -278,18 +279,25 @@ def _restyle_scene(root: Any) -> None:
     floor.set("size", f"{_FLOOR_HALF_SIZE} {_FLOOR_HALF_SIZE} 0.1")
 
 
-def _texture_assets(assets: Mapping[str, Any], cache_dir: Path | None) -> dict[str, Any]:
-    """Returns the model's assets plus the grass and sky PNGs."""
-    return {**assets, **textures.texture_assets(cache_dir)}
+def _texture_assets(
+    assets: Mapping[str, Any], cache_dir: Path | None, sky: bytes | None = None
+) -> dict[str, Any]:
+    """Returns the model's assets plus the grass and sky PNGs (and a user's sky image)."""
+    extra = {} if sky is None else {textures.USER_SKY_FILE: sky}
+    return {**assets, **textures.texture_assets(cache_dir), **extra}
 
 
-def _humanoid_xml(xml: str | bytes) -> bytes:
+def _sky_file(sky: bytes | None) -> str:
+    return textures.SKY_FILE if sky is None else textures.USER_SKY_FILE
+
+
+def _humanoid_xml(xml: str | bytes, sky: bytes | None = None) -> bytes:
     """Returns the humanoid MJCF with the TADPoLe scene and the front camera as camera 0."""
     from dm_control.utils import xml_tools
     from lxml import etree
 
     root = etree.XML(xml if isinstance(xml, bytes) else xml.encode(), etree.XMLParser())
-    _restyle_scene(root)
+    _restyle_scene(root, _sky_file(sky))
     torso = xml_tools.find_element(root, "body", "torso")
     back = xml_tools.find_element(root, "camera", "back")
     front = etree.Element("camera", name="front", **_HUMANOID_FRONT_CAMERA)
@@ -297,13 +305,13 @@ def _humanoid_xml(xml: str | bytes) -> bytes:
     return etree.tostring(root)
 
 
-def _dog_xml(xml: str | bytes) -> bytes:
+def _dog_xml(xml: str | bytes, sky: bytes | None = None) -> bytes:
     """Returns the dog MJCF with the TADPoLe scene and the re-aimed y-axis camera (camera 0)."""
     from dm_control.utils import xml_tools
     from lxml import etree
 
     root = etree.XML(xml if isinstance(xml, bytes) else xml.encode(), etree.XMLParser())
-    _restyle_scene(root)
+    _restyle_scene(root, _sky_file(sky))
     xml_tools.find_element(root, "camera", "y-axis").set("xyaxes", _DOG_CAMERA_XYAXES)
     return etree.tostring(root)
 
@@ -341,7 +349,9 @@ def _fixed_start_dog_cls(parent: type) -> type:
     return FixedStartDog
 
 
-def _build_tadpole_dm(spec: TaskSpec, seed: int, cache_dir: Path | None) -> Any:
+def _build_tadpole_dm(
+    spec: TaskSpec, seed: int, cache_dir: Path | None, sky: bytes | None = None
+) -> Any:
     """Returns the modified dm_control ``control.Environment`` for a paper Humanoid/Dog task."""
     from dm_control.rl import control
     from dm_control.suite import dog, humanoid
@@ -350,7 +360,7 @@ def _build_tadpole_dm(spec: TaskSpec, seed: int, cache_dir: Path | None) -> Any:
     if spec.domain == "humanoid":
         xml, assets = humanoid.get_model_and_assets()
         physics = humanoid.Physics.from_xml_string(
-            _humanoid_xml(xml), _texture_assets(assets, cache_dir)
+            _humanoid_xml(xml, sky), _texture_assets(assets, cache_dir, sky)
         )
         speed = {"stand": 0.0, "walk": humanoid._WALK_SPEED, "run": humanoid._RUN_SPEED}
         task = _fixed_pose_humanoid_cls()(
@@ -359,7 +369,9 @@ def _build_tadpole_dm(spec: TaskSpec, seed: int, cache_dir: Path | None) -> Any:
         control_timestep = humanoid._CONTROL_TIMESTEP
     elif spec.domain == "dog":
         xml, assets = dog.get_model_and_assets(floor_size=_FLOOR_HALF_SIZE, remove_ball=True)
-        physics = dog.Physics.from_xml_string(_dog_xml(xml), _texture_assets(assets, cache_dir))
+        physics = dog.Physics.from_xml_string(
+            _dog_xml(xml, sky), _texture_assets(assets, cache_dir, sky)
+        )
         if spec.task == "stand":
             task = _fixed_start_dog_cls(dog.Stand)(random=random)
         else:
@@ -638,6 +650,8 @@ class TadpoleEnv(gym.Env[np.ndarray, np.ndarray]):
             "render_fps": round(1.0 / (sim.dt * task_spec.action_repeat)),
         }
         self._sim_steps = 0
+        self.sky = "the task's own"
+        """Which sky the scene has (`make_env` sets it: procedural, or a file and its hash)."""
         self._needs_reset = True
 
     @property
@@ -728,6 +742,7 @@ def make_env(
     render_quality: RenderQuality = "paper",
     texture_cache_dir: Path | None = None,
     noise_range: tuple[int, int] | None = None,
+    sky: str | Path | None = None,
 ) -> TadpoleEnv:
     """Returns the task ``name`` (see ``list_tasks()``) as a gymnasium env.
 
@@ -736,6 +751,8 @@ def make_env(
     ``render_views()`` (default: just the reward camera). ``render_quality="fast"`` turns off
     multisampling, shadows and reflections for CPU rendering; "paper" keeps the paper's look.
     ``noise_range`` overrides the task's noise-level range [low, high) (``env.noise_range``).
+    ``sky`` is a skybox PNG for the Humanoid and Dog scenes in place of the procedural sky
+    (e.g. the authors' custom_envs/common_assets/skybox.png); ``env.sky`` says which is in use.
     """
     spec = task_spec(name)
     if render_quality not in ("paper", "fast"):
@@ -761,18 +778,23 @@ def make_env(
     spec = dataclasses.replace(spec, **overrides)
     if cameras is not None and len(cameras) == 0:
         raise ValueError("cameras must name at least one camera")
+    if sky is not None and spec.family != "tadpole":
+        raise ValueError(f"a sky image is for the Humanoid and Dog scenes; {name} has its own")
+    sky_png = None if sky is None else textures.read_sky(sky)
 
     sim: Sim
     if spec.family == "metaworld":
         assert spec.episode_steps is not None
         sim = MetaWorldSim(spec.task, seed, spec.episode_steps)
     elif spec.family == "tadpole":
-        sim = DmControlSim(_build_tadpole_dm(spec, seed, texture_cache_dir))
+        sim = DmControlSim(_build_tadpole_dm(spec, seed, texture_cache_dir, sky_png))
     else:
         sim = DmControlSim(_build_suite_dm(spec, seed))
     views = tuple(cameras) if cameras is not None else (spec.camera,)
     try:
-        return TadpoleEnv(spec, sim, seed=seed, cameras=views, render_quality=render_quality)
+        env = TadpoleEnv(spec, sim, seed=seed, cameras=views, render_quality=render_quality)
     except Exception:
         sim.close()
         raise
+    env.sky = textures.sky_description(sky) if spec.family == "tadpole" else "the task's own"
+    return env

@@ -8,6 +8,7 @@ every actor process (and every machine) renders the same scene.
 from __future__ import annotations
 
 import functools
+import hashlib
 import io
 import os
 import tempfile
@@ -190,6 +191,41 @@ def _cached_png(path: Path, make: Callable[[], np.ndarray]) -> bytes:
     except OSError as e:
         warnings.warn(f"could not cache texture {path}: {e}; using it from memory", stacklevel=3)
     return data
+
+
+USER_SKY_FILE = "tadpole-sky-user.png"
+"""The asset name a user's sky image is given in the model."""
+
+PROCEDURAL_SKY = f"procedural v{TEXTURE_VERSION}"
+"""What `sky_description` says of the shipped sky."""
+
+
+def read_sky(path: str | Path) -> bytes:
+    """A user's skybox PNG: a 4 x 3 grid of square cube faces in ``SKY_GRIDLAYOUT`` (as the
+    authors' custom_envs/common_assets/skybox.png); ValueError saying what is wrong."""
+    file = Path(path)
+    try:
+        data = file.read_bytes()
+    except OSError as e:
+        raise ValueError(f"sky image {file}: {e.strerror or e}") from None
+    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+        raise ValueError(f"sky image {file} is not a PNG file")
+    with Image.open(io.BytesIO(data)) as image:
+        width, height = image.size
+    if width * 3 != height * 4:
+        raise ValueError(
+            f"sky image {file} is {width}x{height}; a skybox is 4 x 3 square faces "
+            f"(width:height 4:3, e.g. 4096x3072), laid out {SKY_GRIDLAYOUT}"
+        )
+    return data
+
+
+def sky_description(path: str | Path | None) -> str:
+    """Which sky a scene has, for banners and run.json: the procedural one or the file."""
+    if path is None:
+        return PROCEDURAL_SKY
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:12]
+    return f"file {Path(path).resolve()} (sha256 {digest})"
 
 
 @functools.lru_cache(maxsize=4)
