@@ -114,6 +114,14 @@ def _score(args: argparse.Namespace) -> int:
         except (ModelNotFoundError, ValueError) as e:  # also a bad --dtype/--device
             print(f"tadpole score: {e}", file=sys.stderr)
             return 2
+        from tadpole.models import default_variant, prompt_note
+
+        variant, negative = default_variant(args.model)  # the toy's: contrastive
+        if args.variant:
+            variant, negative = args.variant, None
+        negative = args.negative_prompt or negative
+        if note := prompt_note(args.model, args.prompt, negative):  # a misspelt word
+            print(f"tadpole score: {note}", file=sys.stderr)
         try:
             jobs = [
                 ScoreJob(
@@ -121,8 +129,8 @@ def _score(args: argparse.Namespace) -> int:
                     args.prompt,
                     np.array([s], np.uint64),
                     noise_samples=max(1, args.noise_samples),
-                    variant=args.variant or "paper",
-                    negative_prompt=args.negative_prompt,
+                    variant=variant,
+                    negative_prompt=negative,
                 )
                 for im, s in zip(images, seeds, strict=True)
             ]
@@ -297,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--variant",
         choices=["paper", "rec", "contrastive"],
-        help="reward variant (default: the server's; in-process: paper)",
+        help="reward variant (default: the server's; in-process: the model's own, contrastive "
+        "against 'a pole hanging down' for toy-cartpole, else paper)",
     )
     p.add_argument("--negative-prompt", help="the contrastive variant's negative prompt")
     p.add_argument(

@@ -205,3 +205,33 @@ def test_a_model_name_that_is_nothing_says_what_exists(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ModelNotFoundError, match=r"a shipped model \(toy-cartpole\)"):
         resolve_model_dir("toy-cartpol")
+
+
+def test_run_notes_prompt_words_the_toy_model_never_saw(tmp_path, capsys):
+    """A misspelt prompt for the toy model is not refused (its sentence encoder takes any
+    text) but noted before the job starts, naming the word; a correct one gets no note."""
+    from tadpole.job import report
+    from tadpole.job.plan import RunConfig, make_plan
+
+    for prompt, noted in [("a pole pointng up", True), ("a pole pointing up", False)]:
+        plan = make_plan(RunConfig(prompt=prompt), cuda=False)
+        report.opening(plan, tmp_path / "r", seed_steps=1000)
+        lines = capsys.readouterr().out.splitlines()
+        notes = [line for line in lines if "never saw" in line]
+        assert len(notes) == noted, lines
+        if noted:
+            assert notes[0].startswith("tadpole run: note: the toy model never saw 'pointng'")
+
+
+@pytest.mark.slow  # three processes load the toy model
+def test_score_with_the_toy_model_notes_an_unseen_word_and_scores_contrastively(tmp_path):
+    Image.new("RGB", (64, 64), (200, 200, 200)).save(tmp_path / "frame.png")
+    argv = ["score", "frame.png", "--model", "toy-cartpole", "--seed", "0", "--prompt"]
+    misspelt = tadpole(*argv, "a pole pointng up", cwd=tmp_path)
+    assert misspelt.returncode == 0, misspelt.stderr
+    assert one_line(misspelt).startswith("tadpole score: note: the toy model never saw 'pointng'")
+    right = tadpole(*argv, "a pole pointing up", cwd=tmp_path)
+    paper = tadpole(*argv, "a pole pointing up", "--variant", "paper", cwd=tmp_path)
+    assert right.returncode == 0 and right.stderr == "", right.stderr
+    assert right.stdout.startswith("frame.png\treward=")
+    assert right.stdout != paper.stdout  # the default is the contrastive reward, not the paper's

@@ -8,6 +8,7 @@ from pathlib import Path
 from tadpole.common.plot import plot, read_evaluations, read_metrics
 from tadpole.common.tasks import reports_success
 from tadpole.job.plan import Plan, RunConfig
+from tadpole.models import prompt_note
 
 
 def say(line: str) -> None:
@@ -31,6 +32,10 @@ def opening(plan: Plan, run_dir: Path, seed_steps: int) -> None:
         if plan.negative_prompt:
             reward += f" against {plan.negative_prompt!r}"
         say(reward)
+    if note := prompt_note(plan.model, plan.prompt, plan.negative_prompt):  # a misspelt word
+        say(note)
+    if plan.sky != "the task's own":
+        say(f"sky: {plan.sky}")
     if plan.preset == "cpu-small":
         say("TD-MPC preset cpu-small (a small CPU preset, not the paper's)")
     if total <= seed_steps:

@@ -42,3 +42,38 @@ def default_variant(model: str | None) -> tuple[str, str | None]:
     if is_toy(model):
         return "contrastive", TOY_NEGATIVE_PROMPT
     return "paper", None
+
+
+def _words(text: str) -> list[str]:
+    return [w.strip(".,;:!?'\"()").lower() for w in text.split() if w.strip(".,;:!?'\"()")]
+
+
+def unseen_words(model: str | None, *prompts: str | None) -> list[str]:
+    """The words of `prompts` that the toy model never saw in its training captions (a
+    misspelling, or a pose it has no caption for), in order; [] for any other model, whose
+    vocabulary is not known here."""
+    if not is_toy(model):
+        return []
+    from tadpole.toy.captions import vocabulary
+
+    known = {w for caption in vocabulary() for w in _words(caption)}
+    out: list[str] = []
+    for prompt in prompts:
+        for word in _words(prompt or ""):
+            if word not in known and word not in out:
+                out.append(word)
+    return out
+
+
+def prompt_note(model: str | None, *prompts: str | None) -> str | None:
+    """One line warning that the toy model never saw some of the prompts' words, or None."""
+    unseen = unseen_words(model, *prompts)
+    if not unseen:
+        return None
+    from tadpole.toy.captions import vocabulary
+
+    known = sorted({w for caption in vocabulary() for w in _words(caption)})
+    return (
+        f"note: the toy model never saw {', '.join(map(repr, unseen))} in its captions, so its "
+        f"reward for this prompt may mean little; its words: {' '.join(known)}"
+    )
