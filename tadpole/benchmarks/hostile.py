@@ -11,6 +11,10 @@ default 64 threads) meets, in turn:
    requests): the time to the first refusal and the statuses;
 4. two streams of garbage and two silent ones, then SIGTERM: the time to exit.
 
+Then, against a second server at its default settings, issue #22's HTTP probes
+(`tadpole.benchmarks.hostile_http`): trickled 64 MiB bodies, 300 clients' overload, a
+reconnecting slowloris, a 100 KB header, and /metrics the moment health says SERVING.
+
 `--server-pythonpath DIR` runs the server from another source tree, e.g. an old checkout
 (`git archive REV | tar -x -C DIR`, then `python DIR/tadpole/protos/build.py`), so the same
 run prints before and after figures on the same machine. Traffic goes to 127.0.0.1 only.
@@ -304,6 +308,9 @@ def shutdown_after_stream_garbage(server: ServerProcess) -> None:
     print(f"  SIGTERM after stream garbage: {took:.1f} s, {what}")
 
 
+HTTP_PHASES = ("trickle", "http-overload", "slowloris", "heads", "metrics")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="tadpole bench hostile", description=__doc__)
     p.add_argument("--garbage", type=int, default=15_000, help="one-byte gRPC messages")
@@ -316,11 +323,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--label", default="this tree", help="what the figures are of")
     p.add_argument(
         "--phases",
-        default="garbage,idle,overload,shutdown",
-        help="which of garbage, idle, overload, shutdown to run (comma list)",
+        default="garbage,idle,overload,shutdown," + ",".join(HTTP_PHASES),
+        help="which of garbage, idle, overload, shutdown (a server with max batch 1, max "
+        "queue 64) and " + ", ".join(HTTP_PHASES) + " (a server at its defaults) to run",
+    )
+    p.add_argument("--trickle-s", type=float, default=30.0, help="trickle: how long")
+    p.add_argument("--clients", type=int, default=300, help="http-overload: HTTP clients")
+    p.add_argument("--overload-s", type=float, default=5.0, help="http-overload: how long")
+    p.add_argument("--lorises", type=int, default=1500, help="slowloris: reconnecting sockets")
+    p.add_argument("--loris-s", type=float, default=10.0, help="slowloris: how long")
+    p.add_argument(
+        "--model-ms", type=float, default=50.0, help="the defaults server's mock model time"
     )
     args = p.parse_args(argv)
     phases = set(args.phases.split(","))
+    unknown = phases - {"garbage", "idle", "overload", "shutdown", *HTTP_PHASES}
+    if unknown:
+        p.error(f"unknown phases: {', '.join(sorted(unknown))}")
+    if phases & {"garbage", "idle", "overload", "shutdown"}:
+        limited(args, phases)
+    if phases & set(HTTP_PHASES):
+        at_defaults(args, phases)
+    return 0
+
+
+def limited(args: argparse.Namespace, phases: set[str]) -> None:
     server_args = ["--scorer", "mock", "--video-scorer", "mock", "--http-port", "0"]
     server_args += ["--mock-latency-ms", "250", "--max-batch", "1", "--max-queue", "64"]
     server = ServerProcess(server_args, args.server_pythonpath)
@@ -338,7 +365,36 @@ def main(argv: list[str] | None = None) -> int:
             shutdown_after_stream_garbage(server)
     finally:
         server.kill()
-    return 0
+
+
+def at_defaults(args: argparse.Namespace, phases: set[str]) -> None:
+    """Issue #22's HTTP probes against a server at its defaults (`hostile_http`)."""
+    from tadpole.benchmarks import hostile_http as probes
+
+    limit = probes.raise_fd_limit()
+    server_args = ["--scorer", "mock", "--video-scorer", "mock", "--http-port", "0"]
+    server = ServerProcess(
+        server_args + ["--mock-latency-ms", f"{args.model_ms:g}"], args.server_pythonpath
+    )
+    assert server.http_port is not None
+    print(
+        f"hostile HTTP clients vs tadpole serve at its defaults ({args.label}; mock model "
+        f"{args.model_ms:g} ms a call; {limit} fds allowed), pid {server.proc.pid}:"
+    )
+    try:
+        if "trickle" in phases:
+            probes.trickle(server.address, server.http_port, args.trickle_s)
+        if "http-overload" in phases:
+            probes.http_overload(server.http_port, args.clients, args.overload_s)
+        if "slowloris" in phases:
+            probes.slowloris(server.http_port, args.lorises, args.loris_s)
+        if "heads" in phases:
+            probes.big_head(server.http_port)
+        print(f"  after: RSS {server.rss_mb():.0f} MB, {server.fds()} fds")
+    finally:
+        server.kill()
+    if "metrics" in phases:
+        probes.metrics_at_serving(args.server_pythonpath)
 
 
 if __name__ == "__main__":

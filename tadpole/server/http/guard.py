@@ -14,9 +14,9 @@ Kept apart, so that no kind of client shuts out another:
   byte holds one byte, until the body timeout answers 408.
 - **Scoring in progress** (`HttpAdmission`): the HTTP requests that hold a body and wait for
   the batcher are bounded (`--http-max-inflight`); past it a request is refused 429 at once,
-  before its body is read, by `ScoreGate` (an ASGI layer in front of the app: no routing, no
-  validation, so the refusal costs well under a millisecond). A slot is taken only once the
-  body is in, so slow bodies do not hold it.
+  by the connection itself as soon as the head is in (`HttpAdmission.early_refusal`: no
+  parsing, no routing, no task, so a refusal costs little more than the accept). A slot is
+  taken only once the body is in, so slow bodies do not hold it.
 
 Refusals of the core's kind (429, 499, 503, 504) come from `tadpole.common.status.status_for`;
 log lines about refusals are rate limited (`RateLimitedLog`), never tracebacks.
@@ -28,7 +28,7 @@ import asyncio
 import json
 import logging
 import time
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Callable
 from typing import Any
 
 from starlette.requests import Request
@@ -43,11 +43,6 @@ MAX_HEAD_BYTES = 16 * 1024
 """Largest request head (request line and headers) accepted; larger ones get 431."""
 SPARED_S = 1.0
 """A new connection that has sent nothing yet is not evicted for this long."""
-
-Scope = MutableMapping[str, Any]
-Receive = Callable[[], Awaitable[MutableMapping[str, Any]]]
-Send = Callable[[MutableMapping[str, Any]], Awaitable[None]]
-ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
 class RateLimitedLog:
@@ -77,8 +72,9 @@ class HttpAdmission:
     `limit()` is read once, at the first request (the loaded core's `http_max_inflight`).
     """
 
-    def __init__(self, limit: Callable[[], int]):
+    def __init__(self, limit: Callable[[], int], on_refused: Callable[[int], None]):
         self._limit = limit
+        self.on_refused = on_refused  # counts an early refusal (the metrics)
         self._slots: Slots | None = None
 
     @property
@@ -107,45 +103,27 @@ class HttpAdmission:
     def release(self) -> None:
         self.slots.release()
 
-
-class ScoreGate:
-    """An ASGI layer in front of the app: a score request that arrives while every HTTP scoring
-    slot is taken is answered 429 (with Retry-After) at once, before its body is read and
-    without routing; `on_refused(status)` counts it. Everything else passes through."""
-
-    def __init__(
-        self,
-        app: ASGIApp,
-        admission: HttpAdmission,
-        on_refused: Callable[[int], None],
-        score_path: str = "/v1/score",
-    ):
-        self.app = app
-        self.admission = admission
-        self.on_refused = on_refused
-        self.score_path = score_path
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        admission = self.admission
-        if not (
-            scope["type"] == "http"
-            and scope["path"] == self.score_path
-            and scope["method"] == "POST"
-            and admission.full()
-        ):
-            await self.app(scope, receive, send)
-            return
-        reject = admission.refuse()
-        body = json.dumps({"detail": reject.detail}).encode()
-        headers = [(k.lower().encode(), v.encode()) for k, v in (reject.headers or {}).items()]
-        headers += [
-            (b"content-type", b"application/json"),
-            (b"content-length", b"%d" % len(body)),
-            (b"connection", b"close"),
-        ]
-        await send({"type": "http.response.start", "status": reject.status, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
+    def early_refusal(self) -> bytes | None:
+        """For a score request whose head just arrived: the whole 429 response when every slot
+        is taken (sent before the body is read, without routing), else None."""
+        if not self.full():
+            return None
+        reject = self.refuse()
         self.on_refused(reject.status)
+        return raw_response(reject)
+
+
+def raw_response(reject: Reject) -> bytes:
+    """A refusal as the bytes of a whole HTTP/1.1 response that closes the connection."""
+    body = json.dumps({"detail": reject.detail}).encode()
+    reason = _REASONS.get(reject.status, "Refused")
+    head = [f"HTTP/1.1 {reject.status} {reason}", "content-type: application/json"]
+    head += [f"{k.lower()}: {v}" for k, v in (reject.headers or {}).items()]
+    head += [f"content-length: {len(body)}", "connection: close", "", ""]
+    return "\r\n".join(head).encode() + body
+
+
+_REASONS = {429: "Too Many Requests", 431: "Request Header Fields Too Large"}
 
 
 # --- request bytes -------------------------------------------------------------------------
@@ -198,8 +176,14 @@ async def read_body(request: Request, limit: int, budget: BodyBudget, timeout_s:
 # --- connections ---------------------------------------------------------------------------
 
 
+_SCORE_HEADS = (b"POST /v1/score ", b"POST /v1/score?")
+
+
 def guarded_protocol(
-    header_timeout_s: float, body_timeout_s: float, max_connections: int
+    header_timeout_s: float,
+    body_timeout_s: float,
+    max_connections: int,
+    admission: HttpAdmission | None = None,
 ) -> type[asyncio.Protocol]:
     """uvicorn's h11 protocol with the connection bounds of the module docstring.
 
@@ -208,8 +192,11 @@ def guarded_protocol(
     - A body still arriving `body_timeout_s` + 5 s after its head closes the connection (the
       score route answers 408 at `body_timeout_s` already; this covers every route).
     - Past `max_connections` open connections, a new one evicts the connection that has been
-      waiting for a request head the longest; when none is waiting (every one is in a
-      request), the new one is closed as soon as it is accepted.
+      waiting for a request head the longest (sparing, for `SPARED_S`, the ones not read yet:
+      up to twice the bound may be open while a burst of new ones is read); when none is
+      waiting (every one is in a request), the new one is closed as soon as it is accepted.
+    - With `admission` (the app's), a score request past its bound is answered 429 as soon as
+      its head is in.
     Refusals are logged at most once per 10 s, as one line.
     """
     import h11
@@ -234,26 +221,50 @@ def guarded_protocol(
             super().connection_made(transport)
             if len(self.connections) > max_connections:
                 victim = self._victim()
-                if victim is None:
+                if victim is not None:
+                    evicted_log(
+                        "HTTP: %d connections are open; closing the ones waiting longest "
+                        "for a request head",
+                        max_connections,
+                    )
+                    victim._evict()
+                elif not waiting or len(self.connections) > 2 * max_connections:
                     refused_log(
                         "HTTP: %d connections are in requests; closing new ones", max_connections
                     )
                     transport.abort()
                     return
-                evicted_log(
-                    "HTTP: %d connections are open; closing the ones waiting longest "
-                    "for a request head",
-                    max_connections,
-                )
-                victim._evict()
+                # else over the bound for a moment: the ones not yet read become evictable
             self._watch()
 
         def data_received(self, data: bytes) -> None:
-            if self.conn.their_state is h11.IDLE and self._head_too_large(data):
+            if self.conn.their_state is h11.IDLE and (
+                self._head_too_large(data) or self._refused_early(data)
+            ):
                 return
             self._heard = True
             super().data_received(data)
             self._watch()
+
+        def _refused_early(self, data: bytes) -> bool:
+            """A score request whose whole head came in one read while every HTTP scoring slot
+            is taken: answered 429 here and closed."""
+            if admission is None or not data.startswith(_SCORE_HEADS):
+                return False
+            if self.conn.trailing_data[0] or b"\r\n\r\n" not in data:
+                return False
+            refusal = admission.early_refusal()
+            if refusal is None:
+                return False
+            self._cancel()
+            self.transport.write(refusal)
+            self.transport.close()
+            return True
+
+        def _answer(self, reject: Reject) -> None:
+            self._cancel()
+            self.transport.write(raw_response(reject))
+            self.transport.close()
 
         def _head_too_large(self, data: bytes) -> bool:
             """Answer 431 and close when the head being received passes MAX_HEAD_BYTES."""
@@ -262,14 +273,7 @@ def guarded_protocol(
                 return False
             if b"\r\n\r\n" in (buffered + data)[: MAX_HEAD_BYTES + 4]:
                 return False  # the head is complete and within bounds; body bytes follow
-            body = b'{"detail":"the request head exceeds %d bytes"}' % MAX_HEAD_BYTES
-            self.transport.write(
-                b"HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: "
-                b"application/json\r\ncontent-length: %d\r\nconnection: close\r\n\r\n%s"
-                % (len(body), body)
-            )
-            self._cancel()
-            self.transport.close()
+            self._answer(Reject(431, f"the request head exceeds {MAX_HEAD_BYTES} bytes"))
             return True
 
         def on_response_complete(self) -> None:

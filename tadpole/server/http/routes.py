@@ -28,7 +28,7 @@ from starlette.requests import ClientDisconnect
 
 import tadpole
 from tadpole.common.auth import http_token_guard
-from tadpole.common.batcher import DeadlineExpired
+from tadpole.common.batcher import DeadlineExpired, http_caller
 from tadpole.common.serve_config import ServeConfig
 from tadpole.common.status import NotReady, one_line
 from tadpole.server.http.codec import (
@@ -43,7 +43,6 @@ from tadpole.server.http.explain import explain_route
 from tadpole.server.http.guard import (
     BodyBudget,
     HttpAdmission,
-    ScoreGate,
     read_body,
 )
 from tadpole.server.http.schemas import (
@@ -113,13 +112,10 @@ def create_app(
         return (c.config if c is not None else config or ServeConfig()).http_max_inflight
 
     metrics.track_queue_depth(depth)
-    admission = HttpAdmission(inflight_limit)
-    app.state.admission = admission
-    app.add_middleware(
-        ScoreGate,
-        admission=admission,
-        on_refused=lambda status: metrics.observe_request("http", str(status), 0.0, 0),
+    admission = HttpAdmission(
+        inflight_limit, lambda status: metrics.observe_request("http", str(status), 0.0, 0)
     )
+    app.state.admission = admission  # HttpServer's connections refuse early through it
     _error_handlers(app, metrics)
     guard, unauthorized = _token_guard(token, metrics)
     _score_route(app, current, admission, metrics, guard, unauthorized)
@@ -233,7 +229,7 @@ def _score_route(
             if remaining is not None and remaining <= 0:
                 raise rejected(DeadlineExpired())
             try:
-                future = c.submit(job, deadline)
+                future = c.submit(job, deadline, http_caller(request.headers, request.client))
             except Exception as e:  # QueueFull, BatcherClosed
                 raise rejected(e) from None
             terms = await _result(request, future, remaining)

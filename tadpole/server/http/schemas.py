@@ -199,9 +199,12 @@ ERRORS: dict[int | str, dict[str, Any]] = {
     422: {"model": Error, "description": "Invalid request, with the one-line reason"},
     429: {
         "model": Error,
-        "description": "The batcher's queue is full, or the server holds too many request "
-        "bytes; back off and retry",
+        "description": "The batcher's queue is full, every HTTP scoring slot is taken "
+        "(--http-max-inflight), or the server holds too many request bytes; back off and "
+        "retry (Retry-After)",
     },
+    431: {"model": Error, "description": "The request head is over 16 KiB"},
+    499: {"model": Error, "description": "The client went away before its answer"},
     503: {"model": Error, "description": "The model is still loading (or the server stopping)"},
     504: {"model": Error, "description": "The deadline passed before the frames were scored"},
 }

@@ -61,7 +61,12 @@ class HttpServer:
             timeout_graceful_shutdown=grace_s,
             ssl_certfile=tls_cert,
             ssl_keyfile=tls_key,
-            http=guarded_protocol(header_timeout_s, body_timeout_s, max_connections),
+            http=guarded_protocol(
+                header_timeout_s,
+                body_timeout_s,
+                max_connections,
+                getattr(app.state, "admission", None),
+            ),
             backlog=min(2048, max_connections),
         )
         self.server = uvicorn.Server(config)
