@@ -9,6 +9,7 @@ each line the README shows must be among the lines the job prints.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import socket
@@ -254,3 +255,19 @@ def test_the_install_section_starts_with_a_command_that_works_from_a_clone():
     ]
     table = re.findall(r"^\| `([\w-]+)` \|", install, re.M)
     assert sorted(table) == sorted(extras)  # the table lists every extra, and only those
+
+
+def test_the_batch_invariant_cost_is_one_figure_everywhere():
+    """The CPU cost of --batch-invariant (measured by `tadpole bench real-arch`) reads the same
+    in the docs, the module that implements it and `tadpole serve --help`."""
+    from tadpole.common.serve_config import ServeConfig
+
+    helps = {f.name: f.metadata.get("help", "") for f in dataclasses.fields(ServeConfig)}
+    sources = {
+        "docs/reward.md": (ROOT / "docs" / "reward.md").read_text(),
+        "tadpole/server/invariant.py": (ROOT / "tadpole" / "server" / "invariant.py").read_text(),
+        "serve --help": helps["batch_invariant"],
+    }
+    for name, text in sources.items():
+        text = " ".join(text.split())
+        assert re.search(r"3\.1x (s/frame )?in float32 and 5\.3x in bfloat16", text), name
