@@ -79,18 +79,22 @@ def episodes(run_dir: Path) -> list:
     return list(EpisodeLog(path)) if path.exists() else []
 
 
-@pytest.mark.timeout(1500)
-def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_cluster, tmp_path):
-    run_dir, log = tmp_path / "run", tmp_path / "run.log"
-    argv = [sys.executable, "-m", "tadpole", "run", "--ray", ray_cluster.address, "--scorer",
-            "mock",
-            "--task", "cartpole-swingup", "--steps", "480", "--actors", "2",
-            "--episode-steps", "40", "--checkpoint-every", "80", "--run-dir", str(run_dir),
-            "--no-progress",
+def job_argv(address: str, run_dir: Path, *extra: str, steps: int = 480) -> list[str]:
+    """A short mock-scorer job on the two-node cluster: servers on the GPU stand-in node,
+    actors on the CPU stand-in node."""
+    return [sys.executable, "-m", "tadpole", "run", "--ray", address, "--scorer", "mock",
+            "--task", "cartpole-swingup", "--steps", str(steps), "--actors", "2",
+            "--episode-steps", "40", "--run-dir", str(run_dir), "--no-progress",
             "--resources", "reward:CPU=0.5,gpu_node=1", "learner:CPU=1,gpu_node=1",
             "actor:CPU=1,cpu_node=1",
             "--set", "seed_steps=80", "batch_size=32", "num_samples=64", "num_elites=8",
-            "iterations=2", "updates_per_step=0.25"]  # fmt: skip
+            "iterations=2", "updates_per_step=0.25", *extra]  # fmt: skip
+
+
+@pytest.mark.timeout(1500)
+def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_cluster, tmp_path):
+    run_dir, log = tmp_path / "run", tmp_path / "run.log"
+    argv = job_argv(ray_cluster.address, run_dir, "--checkpoint-every", "80")
     with open(log, "w") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=ray_cluster.env)
     try:
@@ -138,6 +142,111 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_clu
         clean = "actor-0~1" if name == "actor-0" else name
         assert said[-1] == len(by_actor.get(clean, [])), (name, said, dict(by_actor))
     assert (run_dir / "checkpoint").exists() and (run_dir / "plot.png").exists()
+
+
+# --- placement up front, lost nodes, signals -------------------------------------------------
+
+
+@pytest.mark.timeout(600)
+def test_an_unsatisfiable_request_fails_at_once_naming_the_resource(ray_cluster, tmp_path):
+    run_dir = tmp_path / "run"
+    # two replicas at gpu_node=1.5 and a learner at 0.5 on a cluster that has gpu_node=2
+    argv = job_argv(ray_cluster.address, run_dir, "--reward-replicas", "2", "--resources",
+                    "reward:CPU=0.5,gpu_node=1.5", "learner:CPU=1,gpu_node=0.5")  # fmt: skip
+    start = time.monotonic()
+    out = subprocess.run(argv, env=ray_cluster.env, capture_output=True, text=True, timeout=300)
+    took = time.monotonic() - start  # Python's start and joining the cluster included
+    assert out.returncode == 1, out.stdout + out.stderr
+    said = [ln for ln in out.stderr.splitlines() if ln.startswith("tadpole run: ")]
+    assert said == [
+        "tadpole run: the Ray cluster cannot hold this job: the job asks for gpu_node=3.5 in "
+        "all (reward 2 x 1.5, learner 0.5); the cluster has gpu_node=2"
+    ], out.stderr
+    assert "Traceback" not in out.stderr and not (run_dir / "placement.json").exists()
+    assert took < 60, f"{took:.0f} s to refuse"
+
+
+def lost_node_run(local: LocalRay, run_dir: Path, log: Path, mode: str):
+    """Start the job, let two episodes in, SIGKILL the CPU node's raylet: (proc, node)."""
+    local.start_node(2, {"gpu_node": 2}, head=True)
+    node = local.start_node(2, {"cpu_node": 2})
+    argv = job_argv(local.address, run_dir, "--on-node-loss", mode)
+    with open(log, "w") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=local.env)
+    wait_for("two episodes", lambda: len(episodes(run_dir)) >= 2, proc, log)
+    os.kill(local.raylet_pid(node), signal.SIGKILL)
+    return proc
+
+
+def check_episodes(run_dir: Path) -> dict[str, list[int]]:
+    """Every actor id's episodes once each, numbered without a gap: none lost or doubled."""
+    by_actor: dict[str, list[int]] = defaultdict(list)
+    for ep in episodes(run_dir):
+        by_actor[ep.actor_id].append(ep.episode)
+    for actor, numbers in by_actor.items():
+        assert sorted(numbers) == list(range(len(numbers))), (actor, numbers)
+    return by_actor
+
+
+@pytest.mark.timeout(2400)
+def test_a_lost_node_ends_the_run_in_one_line_and_resume_completes_it(tmp_path):
+    run_dir, log = tmp_path / "run", tmp_path / "run.log"
+    with LocalRay(base_env=ENV) as local:
+        proc = lost_node_run(local, run_dir, log, "stop")
+        try:
+            code = proc.wait(timeout=600)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        output = log.read_text()
+        assert code == 1, output
+        said = [ln for ln in output.splitlines() if "--on-node-loss stop" in ln]
+        assert len(said) == 1, output
+        assert " is gone: " in said[0] and "cpu_node" in said[0], said
+        assert said[0].endswith(f"continue with `tadpole run --resume {run_dir}`"), said
+        before = check_episodes(run_dir)
+        assert before, "no episode arrived before the node was lost"
+
+        local.start_node(2, {"cpu_node": 2})  # a replacement node joins
+        resume = [sys.executable, "-m", "tadpole", "run", "--resume", str(run_dir), "--progress"]
+        out = subprocess.run(resume, env=local.env, capture_output=True, text=True, timeout=1200)
+        assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-4000:]
+        assert "on Ray" in out.stdout, out.stdout  # --ray came from run.json, not the command
+    after = check_episodes(run_dir)
+    for actor, numbers in before.items():  # what the first part delivered is all still there
+        assert after[actor][: len(numbers)] == numbers, actor
+    plan = json.loads((run_dir / "run.json").read_text())
+    final = [ep for ep in episodes(run_dir) if ep.actor_id == f"eval.r{plan['incarnation']}"]
+    assert len(final) == plan["eval_episodes"] and all(ep.eval for ep in final), final
+    assert not (run_dir / "scale.json").exists() and not (run_dir / "ray-registry.json").exists()
+    counts = re.findall(r"(\d+)/(\d+) env steps", out.stdout)  # the plain progress lines
+    assert counts and all(int(n) <= int(total) for n, total in counts), counts
+
+
+@pytest.mark.timeout(1800)
+def test_sigterm_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path):
+    run_dir, log = tmp_path / "run", tmp_path / "run.log"
+    with LocalRay(base_env=ENV) as local:
+        proc = lost_node_run(local, run_dir, log, "wait")
+        try:
+            wait_for("the line on what the lost actors wait for",
+                     lambda: "wait for resources" in log.read_text(), proc, log)  # fmt: skip
+            start = time.monotonic()
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=120)
+            took = time.monotonic() - start
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    output = log.read_text()
+    assert code == 130, output
+    said = [ln for ln in output.splitlines() if "wait for resources" in ln]
+    assert len(said) == 1, said
+    assert " is gone: actor-0, actor-1 wait for resources: they ask for " in said[0], said
+    assert "cpu_node=0: no node offers cpu_node" in said[0], said
+    check_episodes(run_dir)
+    print(f"SIGTERM to exit: {took:.1f} s")
+    assert took < 30, f"{took:.0f} s from SIGTERM to exit"
 
 
 # --- isolation: the bench and this fixture leave a user's own Ray alone ------------------------

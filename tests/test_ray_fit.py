@@ -60,7 +60,10 @@ def test_free_resources_and_live_nodes():
     two = {"actor-0": {"CPU": 1, "cpu_node": 1}, "actor-1": {"CPU": 1, "cpu_node": 1}}
     assert shortfall(two, live_nodes(nodes)) is None
     three = two | {"actor-2": {"CPU": 1, "cpu_node": 1}}
-    assert shortfall(three, live_nodes(nodes)).startswith("the job asks for CPU=3 in all")
+    assert shortfall(three, live_nodes(nodes)) == (
+        "the job asks for CPU=3, cpu_node=3 in all (actor-0, actor-1, actor-2); the cluster has "
+        "CPU=2, cpu_node=2"
+    )
     assert fmt({"cpu_node": 1, "CPU": 0.5, "GPU": 0}) == "CPU=0.5, cpu_node=1"
 
 

@@ -79,6 +79,7 @@ class LocalRay:
     env: dict[str, str] = field(default_factory=dict)
     nodes: list[Node] = field(default_factory=list)
     address: str = ""
+    dashboard_url: str = ""
 
     def __post_init__(self) -> None:
         # short: Ray's unix sockets live under it, and a socket path has at most 107 bytes
@@ -105,8 +106,11 @@ class LocalRay:
         resources: dict[str, float] | None = None,
         head: bool = False,
         timeout_s: float = 240.0,
+        dashboard: bool = False,
     ) -> Node:
-        """Start a node (the head first) and wait until it runs; RayStartError if it cannot."""
+        """Start a node (the head first) and wait until it runs; RayStartError if it cannot.
+        `dashboard`: the head serves Ray's dashboard and job server (`ray job submit`) at
+        `dashboard_url`."""
         if head == bool(self.nodes):
             raise ValueError("the head is the first node, and there is one")
         names = [
@@ -159,8 +163,11 @@ class LocalRay:
                 str(ports["client-server"]),
                 "--dashboard-port",
                 str(ports["dashboard"]),
-                "--include-dashboard=false",
+                "--dashboard-host",
+                self.node_ip,
+                f"--include-dashboard={str(dashboard).lower()}",
             ]
+            self.dashboard_url = f"http://{self.node_ip}:{ports['dashboard']}"
         else:
             argv += ["--address", self.address]
         log = Path(self.temp_dir) / f"start-{len(self.nodes)}.log"
@@ -197,6 +204,18 @@ class LocalRay:
             except subprocess.TimeoutExpired:
                 os.killpg(node.proc.pid, signal.SIGKILL)
                 node.proc.wait()
+
+    def raylet_pid(self, node: Node) -> int:
+        """The pid of that node's raylet (the process a lost node loses first)."""
+        flag = f"--node_manager_port={node.ports['node-manager']}".encode()
+        for pid in self.pids():
+            try:
+                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if argv[0].endswith(b"/raylet") and flag in argv:
+                return pid
+        raise LookupError(f"no raylet with {flag.decode()} among this cluster's processes")
 
     def pids(self) -> list[int]:
         """Every live process of this cluster (and of the jobs it ran), by its marker."""

@@ -5,6 +5,8 @@ argv.py        each child's command line, from the plan
 backend.py     the start/poll/stop protocol every backend implements; the learner watch
 local.py       the local backend: children of `tadpole run` on loopback
 ray_backend.py the Ray backend: the same processes as Ray actors (`--ray ADDRESS`)
+ray_actors.py  its Ray actors: a Process per process of the job, the Registry
+ray_fit.py     whether the job's requests fit a Ray cluster, and what is missing (no Ray needed)
 resources.py   per-role resource requests and placement lines (no Ray needed)
 progress.py    the live bar, or plain lines where the terminal has no width
 report.py      the opening and the final lines (the plot: `tadpole.common.plot`)

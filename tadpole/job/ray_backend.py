@@ -1,13 +1,14 @@
 """The Ray backend (`tadpole run --ray ADDRESS`): the same job on a Ray cluster.
 
 Every process of the local run (the reward servers, the learner, the actors) becomes a Ray
-actor with resource requests. Each one runs exactly the command that `tadpole run` runs
-locally, as its child on whatever node Ray placed it, so the wire (gRPC, its batching, the
-episode protocol) is unchanged and other projects keep calling a reward server directly.
+actor with resource requests (tadpole.job.ray_actors.Process). Each one runs exactly the
+command that `tadpole run` runs locally, as its child on whatever node Ray placed it, so the
+wire (gRPC, its batching, the episode protocol) is unchanged and other projects keep calling a
+reward server directly.
 
     driver (`tadpole run --ray`)        Ray cluster
     ┌──────────────────────────┐        ┌──────────────────────────────────────────────┐
-    │ plan, run folder,        │ spawns │ Registry (named): role -> host:port, starts  │
+    │ plan, run folder,        │ spawns │ Registry (named, on the driver's node)       │
     │ progress, placement.json │ ─────▶ │ Process "reward-i"  {GPU or custom resource} │
     │ scale target (scale.json)│        │ Process "learner"   {GPU or custom resource} │
     └──────────────────────────┘        │ Process "actor-i"   {CPU}                    │
@@ -16,21 +17,29 @@ episode protocol) is unchanged and other projects keep calling a reward server d
 Addresses are discovered through Ray: a server's Process registers its node's host:port in
 the named Registry once the server listens, and an actor's Process resolves the reward
 replicas (a comma list, balanced round-robin by the client) and the learner from it. No host
-list is written by hand.
+list is written by hand. It implements the backend protocol of `tadpole.job.backend`.
 
-It implements the backend protocol of `tadpole.job.backend` (start, poll, stop_actors,
-evaluate, stop); the argv of every process comes from `tadpole.job.argv`, as locally.
+Placement is checked before anything starts: the job's requests must fit the live nodes
+(tadpole.job.ray_fit, one line naming the resource otherwise), and Ray must reserve them at
+once (a placement group, given up after PLACEMENT_WAIT_S). A request the cluster cannot
+satisfy fails in seconds instead of leaving Ray actors pending.
 
-Faults use Ray's own restart mechanism (`max_restarts`), not our supervisor loop: a Process
-whose child exits unexpectedly (during start-up too) exits as well, and Ray starts it again
-with the same arguments. A
-restarted server binds the port it had when it comes back on the same node, so clients
-reconnect transparently; a restarted actor comes back under a new actor id (`actor-0~1`),
-since its unacknowledged episodes died with it; the learner resumes from its checkpoint and
-episode log in the run folder. Nothing acknowledged is lost and nothing is duplicated.
+Faults use Ray's own restarts (`max_restarts`): a Process whose child exits unexpectedly
+exits too, and Ray starts it again with the same arguments. A restarted server binds the port
+it had when it comes back on the same node; a restarted actor comes back under a new actor id
+(`actor-0~1`), since its unacknowledged episodes died with it; the learner resumes from its
+checkpoint and episode log in the run folder. Nothing acknowledged is lost or duplicated.
 
-The run folder must be reachable at the same path from the driver and the learner's node (a
-shared file system, or pin the learner to the driver's node with a custom resource).
+The job's state survives any node but the driver's: the Registry is pinned to the driver's
+node, restarted without limit, and keeps its state in the run folder. When a node is lost,
+Ray restarts its processes where the nodes left have room; where they have none, the driver
+says in one line what is missing and waits for a node to join (`--on-node-loss wait`) or ends
+the run for a later `--resume` (`--on-node-loss stop`). Every wait of the driver is short, so
+Ctrl-C and SIGTERM stop the job within seconds; a process that does not stop in time is
+killed (its child gets SIGTERM through its lifeline).
+
+The run folder must be reachable at the same path from the driver and every node that writes
+to it (a shared file system), or pin the learner to the driver's node with a custom resource.
 """
 
 from __future__ import annotations
@@ -38,195 +47,37 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import signal
-import socket
-import subprocess
-import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import ray
 
-from tadpole.common import lifeline
 from tadpole.job.argv import JobArgv
 from tadpole.job.backend import Interrupted, RunFailed
 from tadpole.job.plan import MAX_RESTARTS, Plan
+from tadpole.job.ray_actors import (
+    ACTOR_ID,
+    HOST,
+    LEARNER,
+    PORT,
+    PORT_FILE,
+    REGISTRY,
+    REWARD,
+    Process,
+    Registry,
+    Spec,
+)
+from tadpole.job.ray_fit import fmt, live_nodes, shortfall
 from tadpole.job.resources import _order, describe, ray_options, scale_target
 
-REWARD, LEARNER = "<tadpole:reward>", "<tadpole:learner>"
-"""Whole-argument placeholders that a Process resolves through the Registry at each start."""
-HOST, PORT, PORT_FILE = "<tadpole:host>", "<tadpole:port>", "<tadpole:port-file>"
-"""Placeholders for a server's node address, its port (the previous one after a restart on the
-same node) and its port file."""
-REGISTRY = "registry"
-"""The Registry's actor name in the job's Ray namespace."""
-ACTOR_ID = "<tadpole:actor-id>"
-"""Placeholder for an actor's id: NAME on the first start, NAME~k after the k-th restart."""
-
-
-# --- the Ray actors ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Spec:
-    """One process of the job: its name, command line (with placeholders) and log path."""
-
-    name: str
-    argv: list[str]
-    log: str
-    server: bool = False  # listens on PORT and writes PORT_FILE; registered once it does
-    actor_id: str | None = None  # the base id behind ACTOR_ID
-    env: dict[str, str] = field(default_factory=dict)
-    finite: bool = False  # runs to its own end (the evaluation actor): its exit is no fault
-
-
-@ray.remote(num_cpus=0)
-class Registry:
-    """Where each process of the job listens, and how often it was started."""
-
-    def __init__(self) -> None:
-        self.addresses: dict[str, tuple[str, int]] = {}
-        self.starts: dict[str, int] = {}
-        self.pids: dict[str, dict[str, Any]] = {}
-        self.failures: dict[str, str] = {}
-
-    def started(self, name: str) -> int:
-        """Count a start of `name`; returns how many came before it."""
-        n = self.starts.get(name, 0)
-        self.starts[name] = n + 1
-        return n
-
-    def register(self, name: str, host: str, port: int) -> None:
-        self.addresses[name] = (host, port)
-
-    def previous(self, name: str) -> tuple[str, int] | None:
-        return self.addresses.get(name)
-
-    def lookup(self, prefix: str) -> list[str]:
-        """host:port of every registered process whose name starts with `prefix`, in order."""
-        names = sorted((n for n in self.addresses if n.startswith(prefix)), key=_order)
-        return [f"{self.addresses[n][0]}:{self.addresses[n][1]}" for n in names]
-
-    def report(self, name: str, where: dict[str, Any]) -> None:
-        self.pids[name] = where
-
-    def fail(self, name: str, why: str) -> None:
-        """Why `name`'s last start failed (the driver says it once Ray gives up on it)."""
-        self.failures[name] = why
-
-    def failure(self, name: str) -> tuple[int, str | None]:
-        """(starts so far, why the last one failed) of `name`."""
-        return self.starts.get(name, 0), self.failures.get(name)
-
-    def placement(self) -> dict[str, dict[str, Any]]:
-        return dict(self.pids)
-
-
-def _get(ref: Any) -> Any:
-    """ray.get of one reference (its stubs type every result as a list)."""
-    return ray.get(ref)
-
-
-@ray.remote(num_cpus=0)
-class Process:
-    """One process of the job, run as this Ray actor's child on the node Ray chose.
-
-    If the child exits unexpectedly, this actor exits too and Ray restarts it (max_restarts).
-    """
-
-    def __init__(self, spec: Spec) -> None:
-        self.spec = spec
-        self.registry = registry = ray.get_actor(REGISTRY)
-        self.stopping = spec.finite
-        self.host: str = ray.util.get_node_ip_address()
-        self.start_no: int = _get(registry.started.remote(spec.name))
-        self.tmp: str = tempfile.mkdtemp(prefix=f"tadpole-{spec.name}-")
-        argv = [self._resolve(a) for a in spec.argv]
-        log_path = Path(spec.log)
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        with open(log_path, "ab") as log:
-            env = {**os.environ, "PYTHONUNBUFFERED": "1", "HF_HUB_OFFLINE": "1", **spec.env}
-            self.proc: subprocess.Popen[bytes] = subprocess.Popen(
-                lifeline.wrap(argv),  # SIGTERM when this worker dies, even by SIGKILL
-                stdout=log, stderr=subprocess.STDOUT, env=env, process_group=0,
-            )  # fmt: skip
-        self.port: int = self._wait_port() if spec.server else 0
-        if spec.server:
-            ray.get(registry.register.remote(spec.name, self.host, self.port))
-        ray.get(registry.report.remote(spec.name, self.where()))
-        threading.Thread(target=self._watch, name="watch", daemon=True).start()
-
-    def _resolve(self, arg: str) -> str:
-        if arg == REWARD:
-            return ",".join(ray.get(self.registry.lookup.remote("reward-")))
-        if arg == LEARNER:
-            found: list[str] = ray.get(self.registry.lookup.remote("learner"))
-            return found[0] if found else "none"
-        if arg == HOST:
-            return self.host
-        if arg == PORT:
-            previous: tuple[str, int] | None = _get(self.registry.previous.remote(self.spec.name))
-            return str(previous[1]) if previous and previous[0] == self.host else "0"
-        if arg == PORT_FILE:
-            return os.path.join(self.tmp, "port")
-        if arg == ACTOR_ID:
-            assert self.spec.actor_id is not None
-            return self.spec.actor_id + (f"~{self.start_no}" if self.start_no else "")
-        return arg
-
-    def _wait_port(self) -> int:
-        """The child's port once it listens. A child that exits first is a fault like a later
-        exit: this actor exits, and Ray restarts it (the Registry keeps why, for the driver)."""
-        path = Path(self.tmp) / "port"
-        while not path.exists():
-            if self.proc.poll() is not None:
-                why = (f"{self.spec.name} exited with code {self.proc.returncode} before it "
-                       f"listened; see {self.spec.log}")  # fmt: skip
-                ray.get(self.registry.fail.remote(self.spec.name, why))
-                with open(self.spec.log, "a") as log:
-                    print(f"tadpole ray: {why}", file=log)
-                os._exit(1)
-            time.sleep(0.05)
-        return int(path.read_text())
-
-    def _watch(self) -> None:
-        code = self.proc.wait()
-        if not self.stopping:  # an unexpected exit: let Ray restart this actor
-            with open(self.spec.log, "a") as log:
-                print(f"tadpole ray: {self.spec.name} exited with code {code}", file=log)
-            os._exit(1)
-
-    def where(self) -> dict[str, Any]:
-        """Node, pids and port of this process (for placement.json and the tests)."""
-        ctx = ray.get_runtime_context()
-        return {
-            "node_id": ctx.get_node_id(),
-            "host": self.host,
-            "hostname": socket.gethostname(),
-            "worker_pid": os.getpid(),
-            "pid": self.proc.pid,
-            "port": self.port,
-            "start": self.start_no,
-        }
-
-    def poll(self) -> int | None:
-        """The child's exit code, None while it runs (the driver polls an evaluation actor,
-        so that a `stop` call is never queued behind a wait)."""
-        return self.proc.poll()
-
-    def stop(self, timeout_s: float = 60.0) -> int:
-        """SIGTERM the child, wait for it (SIGKILL after `timeout_s`); its exit code."""
-        self.stopping = True
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                return self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        return self.proc.wait()
+PLACEMENT_WAIT_S = 30.0
+"""How long Ray may take to reserve the job's resources at start, when they fit the cluster."""
+PING_S = 1.5
+"""How long one health pass waits for the processes' answers."""
+STOP_S = 6.0
+"""The whole stop after Ctrl-C, SIGTERM or a failure; a clean end gives each group 90 s."""
 
 
 def connect(address: str) -> dict[str, float]:
@@ -234,9 +85,6 @@ def connect(address: str) -> dict[str, float]:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(address=address, log_to_driver=False, namespace=f"tadpole-{os.getpid()}")
     return {k: float(v) for k, v in ray.cluster_resources().items()}
-
-
-# --- the backend ---------------------------------------------------------------------------
 
 
 class RayBackend:
@@ -256,11 +104,18 @@ class RayBackend:
         self.env = {"TADPOLE_TOKEN": token}  # for every process
         self.registry: Any = None
         self.handles: dict[str, Any] = {}
+        self.roles: dict[str, str] = {}  # process name -> role (its resource request)
         self.restarts: dict[str, int] = {}  # each process's restart limit
         self.target = self.cfg.actors
         self.training = True
         self.placement_path = run_dir / "placement.json"
+        self.state_path = run_dir / "ray-registry.json"
         self._announced: dict[str, int] = {}
+        self._pings: dict[str, Any] = {}  # name -> its outstanding `where` call
+        self.silent: dict[str, float] = {}  # name -> since when it has not answered
+        self._said: set[str] = set()  # what the driver already said about waiting processes
+        self._stop: threading.Event | None = None
+        self._deadline: float | None = None  # set once a signal or a failure hurries the stop
         self.reward_address = self.learner_address = ""
 
     def describe(self) -> list[str]:
@@ -289,13 +144,57 @@ class RayBackend:
             name=f"{spec.name}", max_restarts=restarts, max_task_retries=0, **options
         ).remote(spec)
         self.handles[spec.name] = handle
+        self.roles[spec.name] = role
         self.restarts[spec.name] = restarts
         return handle
+
+    # -- placement, checked up front ----------------------------------------------------------
+
+    def job_requests(self, actors: int) -> dict[str, dict[str, float]]:
+        """Process name -> its resource request, for the servers, the learner and `actors`."""
+        out = {f"reward-{i}": self.resources["reward"] for i in range(self.cfg.reward_replicas)}
+        out["learner"] = self.resources["learner"]
+        return out | {self.argv.actor_id(i): self.resources["actor"] for i in range(actors)}
+
+    def check_placement(self, stop: threading.Event) -> None:
+        """RunFailed (one line, the resource named) unless the job fits the live nodes and Ray
+        reserves it within PLACEMENT_WAIT_S; Interrupted on a signal."""
+        from ray.util.placement_group import placement_group, remove_placement_group
+
+        requests = self.job_requests(self.target)
+        why = shortfall(requests, live_nodes(ray.nodes()))
+        if why is not None:
+            raise RunFailed(f"the Ray cluster cannot hold this job: {why}")
+        bundles = [{k: v for k, v in r.items() if v} for r in requests.values()]
+        pg = placement_group([b for b in bundles if b], strategy="PACK")
+        try:
+            until = time.monotonic() + PLACEMENT_WAIT_S
+            while not ray.wait([pg.ready()], timeout=0.5)[0]:
+                if stop.is_set():
+                    raise Interrupted("interrupted while Ray reserved the job's resources")
+                if time.monotonic() > until:
+                    free = {k: float(v) for k, v in ray.available_resources().items()}
+                    raise RunFailed(
+                        f"Ray did not reserve this job's resources in {PLACEMENT_WAIT_S:.0f} s: "
+                        f"the cluster has them, but other work holds them (free now: "
+                        f"{fmt({k: v for k, v in free.items() if k in _keys(requests)})})"
+                    )
+        finally:
+            remove_placement_group(pg)
 
     # -- the protocol -----------------------------------------------------------------------
 
     def start(self, stop: threading.Event) -> None:
-        self.registry = Registry.options(name=REGISTRY).remote()  # type: ignore[attr-defined]
+        self._stop = stop
+        for stale in (self.run_dir / "scale.json", self.state_path):  # a previous run's
+            stale.unlink(missing_ok=True)
+        self.check_placement(stop)
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+        self.registry = Registry.options(  # type: ignore[attr-defined]
+            name=REGISTRY, max_restarts=-1, max_task_retries=-1, scheduling_strategy=here
+        ).remote(str(self.state_path))
         names = [f"reward-{i}" for i in range(self.cfg.reward_replicas)]
         for i, name in enumerate(names):
             self.launch("reward", self.server_spec(name, self.argv.server(i, 0, "-")))
@@ -345,11 +244,11 @@ class RayBackend:
         names = self.actor_names()
         for i in range(len(names), actors):
             self.launch("actor", self.actor_spec(i))
-        for name in names[actors:][::-1]:
-            ray.get(self.handles.pop(name).stop.remote())
+        if names[actors:]:
+            self._stop_group(names[actors:][::-1], 90.0)
 
     def placement(self) -> dict[str, dict[str, Any]]:
-        return dict(ray.get(self.registry.placement.remote()))
+        return dict(ray.get(self.registry.placement.remote(), timeout=30.0))
 
     def _write_placement(self) -> None:
         placement = self.placement()
@@ -365,23 +264,75 @@ class RayBackend:
                 print(f"tadpole run: {line}", flush=True)
             self._announced |= {n: w["start"] for n, w in fresh.items()}
 
-    def _check(self) -> None:
-        """Raise if a process is dead for good (Ray's restarts are used up)."""
-        from ray.exceptions import ActorDiedError, ActorUnavailableError
+    # -- health: restarts, lost nodes ---------------------------------------------------------
 
-        pings = {name: h.where.remote() for name, h in self.handles.items()}
-        for name, ref in pings.items():
+    def _check(self) -> None:
+        """One health pass (at most PING_S): RunFailed for a process out of restarts; the
+        processes that do not answer are watched by `_waiting`."""
+        from ray.exceptions import ActorDiedError, RayActorError
+
+        for name, handle in self.handles.items():
+            if name not in self._pings:
+                self._pings[name] = handle.where.remote()
+        refs = {ref: name for name, ref in self._pings.items() if name in self.handles}
+        done, _ = ray.wait(list(refs), num_returns=len(refs), timeout=PING_S)
+        now = time.monotonic()
+        for ref in done:
+            name = refs[ref]
+            del self._pings[name]
             try:
-                ray.get(ref, timeout=30.0)
-            except (ActorUnavailableError, ray.exceptions.GetTimeoutError):
-                continue  # restarting
+                ray.get(ref)
+                self.silent.pop(name, None)
             except ActorDiedError as e:
-                if self._dead_for_good(name) is None:
-                    continue  # it died with this ping in flight; Ray restarts it
-                raise RunFailed(
-                    f"{name} died after {MAX_RESTARTS} restarts; see its log in "
-                    f"{self.run_dir / 'logs'}: {str(e).splitlines()[0]}"
-                ) from None
+                if self._dead_for_good(name) is not None:
+                    raise RunFailed(
+                        f"{name} died after {MAX_RESTARTS} restarts; see its log in "
+                        f"{self.run_dir / 'logs'}: {str(e).splitlines()[0]}"
+                    ) from None
+                self.silent.setdefault(name, now)  # Ray restarts it
+            except RayActorError:  # unavailable: restarting
+                self.silent.setdefault(name, now)
+        for ref, name in refs.items():
+            if ref not in done:
+                self.silent.setdefault(name, now)
+        self._waiting()
+
+    def _waiting(self) -> None:
+        """Say once what the silent processes wait for: a node that is gone, or resources. A
+        lost node's processes with no room left end the run under --on-node-loss stop."""
+        if not self.silent:
+            self._said.clear()
+            return
+        placement = self.placement()
+        alive = live_nodes(ray.nodes())
+        lost = sorted((n for n in self.silent if placement.get(n, {}).get("node_id") not in alive
+                       and n in placement), key=_order)  # fmt: skip
+        stuck = [n for n, t in self.silent.items() if time.monotonic() - t > 30.0]
+        names = sorted(set(lost) | set(stuck), key=_order)
+        if not names:
+            return
+        free = {node: dict(r) for node, r in alive.items()}
+        for name, where in placement.items():  # what the answering processes hold
+            if name in self.handles and name not in self.silent and where["node_id"] in free:
+                for k, v in self.resources[self.roles[name]].items():
+                    free[where["node_id"]][k] = free[where["node_id"]].get(k, 0.0) - v
+        why = shortfall({n: self.resources[self.roles[n]] for n in names}, free, "they ask")
+        gone = sorted({placement[n]["node_id"][:8] for n in lost})
+        head = f"node {', '.join(gone)} is gone: " if gone else ""
+        if why is None and not lost:
+            return  # room enough: a slow start, not a missing resource
+        if why is None:
+            line = f"{head}Ray restarts {', '.join(names)} on the nodes left"
+        else:
+            line = f"{head}{', '.join(names)} wait for resources: {why}"
+        if line not in self._said:
+            self._said.add(line)
+            print(f"tadpole run: {line}", flush=True)
+        if lost and why is not None and self.cfg.on_node_loss == "stop":
+            raise RunFailed(
+                f"{line}; stopped (--on-node-loss stop): once the cluster has room, continue "
+                f"with `tadpole run --resume {self.run_dir}`"
+            )
 
     def poll(self) -> None:
         self._check()
@@ -403,9 +354,22 @@ class RayBackend:
         argv = [*self.argv.evaluation(REWARD, LEARNER, name), "--actor-id", ACTOR_ID]
         handle = self.launch("actor", self.spec(name, argv, actor_id=name, finite=True), 0)
         self._started([name], stop)
-        while (code := ray.get(handle.poll.remote(), timeout=60.0)) is None:
-            if stop.wait(0.5):
-                raise Interrupted("interrupted during the final evaluation")  # stop() ends it
+        from ray.exceptions import RayActorError
+
+        code = None
+        while code is None:
+            ref = handle.poll.remote()
+            while not ray.wait([ref], timeout=0.5)[0]:
+                if stop.is_set():
+                    raise Interrupted("interrupted during the final evaluation")  # stop() ends it
+            try:
+                code = ray.get(ref)
+            except RayActorError as e:
+                raise RunFailed(f"the evaluation actor died ({str(e).splitlines()[0]}); the "
+                                f"training is kept: `tadpole run --resume {self.run_dir}` "
+                                "evaluates again") from None  # fmt: skip
+            if code is None and stop.wait(0.5):
+                raise Interrupted("interrupted during the final evaluation")
         self.handles.pop(name)
         ray.kill(handle, no_restart=True)
         if code != 0:
@@ -413,8 +377,37 @@ class RayBackend:
                             f"{self.run_dir / 'logs' / (name + '.log')}")  # fmt: skip
         return int(code)
 
+    def _until(self, normal: float) -> float:
+        """The deadline of a wait: `normal`, or STOP_S after a signal arrived."""
+        if self._stop is not None and self._stop.is_set() and self._deadline is None:
+            self._deadline = time.monotonic() + STOP_S
+        return normal if self._deadline is None else min(normal, self._deadline)
+
+    def _stop_group(self, names: list[str], timeout_s: float) -> dict[str, int | None]:
+        """Stop these processes together within `timeout_s` (or what a signal leaves); kill
+        the rest. Their exit codes (None: killed, or unreachable)."""
+        codes: dict[str, int | None] = dict.fromkeys(names)
+        pending = {self.handles[n].stop.remote(): n for n in names if n not in self.silent}
+        normal = time.monotonic() + timeout_s
+        while pending and (left := self._until(normal) - time.monotonic()) > 0:
+            done, _ = ray.wait(list(pending), num_returns=len(pending), timeout=min(0.5, left))
+            for ref in done:
+                name = pending.pop(ref)
+                try:
+                    codes[name] = int(ray.get(ref))
+                except Exception:  # noqa: BLE001 - it died meanwhile: nothing left to stop
+                    codes[name] = None
+        for name in names:
+            ray.kill(self.handles.pop(name), no_restart=True)
+            self.silent.pop(name, None)
+            self._pings.pop(name, None)
+        return codes
+
     def stop(self) -> dict[str, int | None]:
-        """Actors first (they flush to the learner), then the learner, then the servers."""
+        """Actors first (they flush to the learner), then the learner, then the servers; in
+        STOP_S in all after a signal or a failure, else 90 s a group."""
+        if self._stop is None or self._stop.is_set() or self.silent:  # not a clean end
+            self._deadline = self._deadline or time.monotonic() + STOP_S
         codes: dict[str, int | None] = {}
         groups = (
             [n for n in self.handles if n.startswith(("actor-", "eval."))],
@@ -423,15 +416,18 @@ class RayBackend:
         )
         try:
             for group in groups:
-                refs = {name: self.handles[name].stop.remote() for name in group}
-                for name, ref in refs.items():
-                    try:
-                        codes[name] = int(ray.get(ref, timeout=90.0))
-                    except Exception:  # noqa: BLE001 - dead or unreachable: nothing to stop
-                        codes[name] = None
+                codes |= self._stop_group(group, 90.0)
             for handle in self.handles.values():
                 ray.kill(handle, no_restart=True)
             self.handles.clear()
+            if self.registry is not None:
+                ray.kill(self.registry, no_restart=True)
         finally:
+            for done in (self.run_dir / "scale.json", self.state_path):
+                done.unlink(missing_ok=True)
             ray.shutdown()
         return codes
+
+
+def _keys(requests: dict[str, dict[str, float]]) -> set[str]:
+    return {k for r in requests.values() for k, v in r.items() if v}

@@ -45,8 +45,10 @@ def place(requests: dict[str, Resources], nodes: dict[str, Resources]) -> dict[s
     return out
 
 
-def shortfall(requests: dict[str, Resources], nodes: dict[str, Resources]) -> str | None:
-    """None if every process fits the nodes at once; else one line naming the resource."""
+def shortfall(
+    requests: dict[str, Resources], nodes: dict[str, Resources], who: str = "the job asks"
+) -> str | None:
+    """None if every process fits the nodes at once; else one line naming the resource(s)."""
     placed = place(requests, nodes)
     homeless = sorted((n for n, where in placed.items() if where is None), key=_order)
     if not homeless:
@@ -59,13 +61,19 @@ def shortfall(requests: dict[str, Resources], nodes: dict[str, Resources]) -> st
             if v:
                 asked[k] += v
                 by_role[k][role(name)].append(v)
-    for key in sorted(asked):
-        offered = sum(r.get(key, 0.0) for r in nodes.values())
-        if asked[key] > offered + 1e-9:
-            parts = ", ".join(_sum_of(role_, amounts) for role_, amounts in by_role[key].items())
-            none = "" if offered else f": no node offers {key}"
-            return (f"the job asks for {key}={asked[key]:g} in all ({parts}); the cluster has "
-                    f"{key}={offered:g}{none}")  # fmt: skip
+    offered = {k: sum(r.get(k, 0.0) for r in nodes.values()) for k in asked}
+    over = [k for k in sorted(asked) if asked[k] > offered[k] + 1e-9]
+    if over:
+        if len(over) == 1:
+            parts = ", ".join(_sum_of(r, amounts) for r, amounts in by_role[over[0]].items())
+        else:
+            parts = _names(sorted((n for n in requests if any(requests[n].get(k) for k in over)),
+                                  key=_order))  # fmt: skip
+        absent = [k for k in over if not offered[k]]
+        none = f": no node offers {', '.join(absent)}" if absent else ""
+        want = ", ".join(f"{k}={asked[k]:g}" for k in over)
+        have = ", ".join(f"{k}={offered[k]:g}" for k in over)
+        return f"{who} for {want} in all ({parts}); the cluster has {have}{none}"
     # 2. one process bigger than any node
     name = homeless[0]
     request = requests[name]
