@@ -329,3 +329,14 @@ def exit_watchdog(seconds: float, what: str, code: int = 0) -> threading.Thread:
     thread = threading.Thread(target=leave, name="tadpole-exit-watchdog", daemon=True)
     thread.start()
     return thread
+
+
+def exit_now(code: int) -> None:
+    """Flush and leave with `code` at once, after an orderly stop: the interpreter's own exit
+    can wait on handler threads grpcio or uvicorn still hold, or spend seconds tearing down
+    torch and large buffers (the learner: 15 s under load), past the bound."""
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

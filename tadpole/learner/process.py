@@ -53,7 +53,7 @@ import tadpole
 from tadpole.common.auth import TOKEN_ENV, read_tls_files, validate_token
 from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.episodes import Episode, EpisodeError, decode_episode
-from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind
+from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind, exit_now
 from tadpole.common.status import InvalidRequest, NotReady, abort, deadline_of, time_left
 from tadpole.common.threads import configure_torch
 from tadpole.common.transport import Slots
@@ -966,7 +966,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"tadpole learn: {e}", file=sys.stderr)
         return 2
-    return run(config)
+    exit_now(run(config))  # stopped in order (checkpoint written): skip the slow teardown
+    return 0  # not reached
 
 
 if __name__ == "__main__":

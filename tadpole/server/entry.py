@@ -25,6 +25,7 @@ from tadpole.common.grpc_server import (
     STOP_BOUND_S,
     allow_open_from_env,
     check_bind,
+    exit_now,
     exit_watchdog,
 )
 from tadpole.common.serve_config import ServeConfig
@@ -181,14 +182,6 @@ def _stop_listener(listener: Any, grace: float) -> None:
         listener.stop(grace)
 
 
-def leave(code: int) -> None:
-    """Exit now with `code`: the interpreter's own exit could wait on a handler thread that
-    grpcio or uvicorn still holds (or a loading thread), past the bound."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-
-
 def _banner(config: ServeConfig, port: int, threads: tuple[int, int, str]) -> None:
     what = config.model if config.scorer == "diffusion" else config.scorer
     say(f"listening on {config.host}:{port}; loading {config.scorer} scorer ({what})")
@@ -289,5 +282,5 @@ def serve(args: argparse.Namespace) -> int:
     clean = shutdown(server, [x for x in listeners if x is not None])
     if not clean:
         say("stopped (some calls were still open)")
-    leave(0)
+    exit_now(0)
     return 0  # not reached
