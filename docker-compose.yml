@@ -86,10 +86,13 @@ services:
       - --learner=learner:50061
       - --num-envs=${TADPOLE_ENVS_PER_ACTOR:-4}
       - --eval-dir=/runs/${TADPOLE_RUN:-humanoid-stand}/videos
+      # TADPOLE_SKY=/path/to/skybox.png: that sky in the Humanoid and Dog scenes (unset: procedural)
+      - --sky=${TADPOLE_SKY:+/tadpole/sky.png}
     environment:
       TADPOLE_TOKEN: ${TADPOLE_TOKEN:?set TADPOLE_TOKEN, the reward server's bearer token}
     volumes:
       - ./runs:/runs
+      - ${TADPOLE_SKY:-/dev/null}:/tadpole/sky.png:ro
     depends_on:
       reward:
         condition: service_healthy

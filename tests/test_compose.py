@@ -83,6 +83,22 @@ def test_settings_come_from_the_environment():
     assert doc["services"]["reward"]["deploy"]["replicas"] == 3
 
 
+def test_a_sky_image_reaches_the_actors_and_unset_keeps_the_procedural_sky(tmp_path):
+    from tadpole.actor.config import ActorConfig
+    from tadpole.config import add_arguments, from_args
+
+    sky = tmp_path / "skybox.png"
+    actor = resolved({"TADPOLE_SKY": str(sky)})["services"]["actor"]
+    assert "--sky=/tadpole/sky.png" in actor["command"]
+    mount = {v["target"]: v for v in actor["volumes"]}["/tadpole/sky.png"]
+    assert mount["source"] == str(sky) and mount["read_only"]
+    plain = resolved()["services"]["actor"]["command"]
+    assert "--sky=" in plain  # empty: the procedural sky
+    parser = argparse.ArgumentParser(exit_on_error=False)
+    add_arguments(parser, ActorConfig)
+    assert not from_args(ActorConfig, parser.parse_args(plain)).sky
+
+
 @pytest.mark.parametrize("files", [GPU_ONLY, CPU], ids=["gpu", "cpu"])
 def test_no_token_no_start_and_the_token_reaches_server_and_actors(files):
     """An open reward server is never the default (issue 14): compose refuses to resolve."""

@@ -267,6 +267,55 @@ def test_a_given_sky_image_appears_in_the_rendered_sky(tmp_path) -> None:
             envs.make_env(task, render_size=16, render_quality="fast", sky=file)
 
 
+def test_the_sky_image_reaches_the_actor_the_job_and_the_gymnasium_factory(tmp_path) -> None:
+    """`tadpole actor --sky`, `tadpole run --sky` (run.json, the banner, each actor's argv)
+    and `gym.make(..., sky=)` all build the scene with the given sky image."""
+    import dataclasses
+
+    import gymnasium as gym
+    from PIL import Image
+
+    import tadpole.integrations.envs as gym_envs
+    from tadpole.actor import process
+    from tadpole.actor.config import ActorConfig
+    from tadpole.common.scoring import InProcessScorer
+    from tadpole.job.argv import JobArgv
+    from tadpole.job.plan import RunConfig, make_plan
+    from tadpole.server.mock import MockScorer
+
+    path = tmp_path / "sky.png"
+    Image.fromarray(np.full((30, 40, 3), (255, 0, 255), np.uint8)).save(path)
+    described = textures.sky_description(path)
+
+    cfg = ActorConfig(env="humanoid-walk", sky=str(path), render_size=32, render_quality="fast",
+                      learner="none", num_envs=1)  # fmt: skip
+    actor = process.Actor(cfg, scorer=InProcessScorer(MockScorer()))
+    try:
+        assert actor.envs[0].sky == described
+        assert np.abs(actor.envs[0].render()[:4].astype(int) - (255, 0, 255)).max() <= 2
+    finally:
+        actor._close_envs()
+
+    plan = make_plan(RunConfig(task="humanoid-walk", scorer="mock", sky=str(path)), cuda=False)
+    assert plan.sky == described and dataclasses.asdict(plan)["sky"] == described  # run.json
+    argv = JobArgv(plan, tmp_path / "run").actor(0, "127.0.0.1:1", "127.0.0.1:2")
+    assert argv[argv.index("--sky") + 1] == str(path.resolve())
+    assert make_plan(RunConfig(task="humanoid-walk", scorer="mock"), cuda=False).sky == (
+        textures.PROCEDURAL_SKY
+    )
+    with pytest.raises(ValueError, match="--sky is for the Humanoid and Dog scenes"):
+        make_plan(RunConfig(task="cartpole-swingup", scorer="mock", sky=str(path)), cuda=False)
+    with pytest.raises(ValueError, match="No such file"):
+        make_plan(RunConfig(task="dog-walk", scorer="mock", sky=str(tmp_path / "no.png")))
+
+    env = gym.make(gym_envs.task_id("humanoid-walk"), client=InProcessScorer(MockScorer()),
+                   render_size=32, render_quality="fast", sky=str(path))  # fmt: skip
+    try:
+        assert env.unwrapped.sky == described
+    finally:
+        env.close()
+
+
 def test_gt_reward_is_the_unchanged_suite_reward() -> None:
     from dm_control.suite import humanoid
 

@@ -77,6 +77,13 @@ class ActorConfig:
             "--video)"
         },
     )
+    sky: str | None = field(
+        default=None,
+        metadata={
+            "help": "skybox PNG (4 x 3 cube faces) for the Humanoid and Dog scenes, e.g. the "
+            "authors' custom_envs/common_assets/skybox.png (unset or empty: the procedural sky)"
+        },
+    )
     noise_range: tuple[int, int] | None = field(
         default=None,
         metadata={"help": "noise-level range LOW HIGH of t (unset: the task's, [400, 500))"},

@@ -137,6 +137,7 @@ class Actor:
                         action_repeat=config.action_repeat,
                         render_quality=config.render_quality,
                         noise_range=config.noise_range,
+                        sky=config.sky or None,
                     )
                 )
         except Exception:
@@ -229,8 +230,8 @@ class Actor:
             self.scorer = scorer
             say(
                 f"{c.actor_id}: {c.num_envs} x {c.env}, prompt {self.prompt!r}, "
-                f"{self.episode_steps} steps per episode, {rewards}, reward server "
-                f"{c.reward_server}, learner {c.learner}"
+                f"{self.episode_steps} steps per episode, {rewards}, sky {self.envs[0].sky}, "
+                f"reward server {c.reward_server}, learner {c.learner}"
             )
             self._sink = sink
             reporter.start()

@@ -47,7 +47,7 @@ _TASKS = [
     "cartpole-swingup",
     "cartpole-balance",
 ]
-_ENV_OPTIONS = ("render_size", "render_quality", "camera", "action_repeat", "noise_range")
+_ENV_OPTIONS = ("render_size", "render_quality", "camera", "action_repeat", "noise_range", "sky")
 
 
 def task_id(task: str) -> str:

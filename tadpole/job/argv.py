@@ -93,6 +93,8 @@ class JobArgv:
                 argv += ["--video-window", str(c.video_window)]
         if c.noise_level != "episode":
             argv += ["--noise-level", c.noise_level]
+        if c.sky:
+            argv += ["--sky", str(Path(c.sky).resolve())]
         repeat = c.action_repeat or default_action_repeat(c.task)
         if repeat:
             argv += ["--action-repeat", str(repeat)]

@@ -102,6 +102,13 @@ class RunConfig:
             "draw); frame: t drawn per frame"
         },
     )
+    sky: str | None = field(
+        default=None,
+        metadata={
+            "help": "skybox PNG for the Humanoid and Dog scenes, e.g. the authors' "
+            "custom_envs/common_assets/skybox.png (unset: the procedural sky)"
+        },
+    )
     render_size: int | None = field(
         default=None, metadata={"help": "frame side (unset: 64 on CPU, the task's size on GPU)"}
     )
@@ -172,6 +179,7 @@ class Plan:
     incarnation: int = 0  # bumped on every resume: actor ids stay unique across restarts
     eval_episodes: int = 1  # the TD-MPC config's: the final evaluation's episodes, every backend
     changed: list[str] = field(default_factory=list)  # flags a resume changed (it prints them)
+    sky: str = "the task's own"  # which sky the scenes have: procedural, or a file and its hash
 
 
 def _has_cuda() -> bool:
@@ -323,7 +331,23 @@ def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
         prompt=prompt,
         variant=variant,
         negative_prompt=negative,
+        sky=sky_in_use(config.task, config.sky),
     )
+
+
+def sky_in_use(task: str, sky: str | None) -> str:
+    """Which sky the task's scenes will have (checked now: a bad file fails before anything
+    starts); ValueError for a sky given to a task without the TADPoLe scene."""
+    from tadpole.actor import textures
+
+    scene = task.split("-")[0] in ("humanoid", "dog")
+    if sky and not scene:
+        raise ValueError(f"--sky is for the Humanoid and Dog scenes; {task} has its own sky")
+    if not scene:
+        return "the task's own"
+    if sky:
+        textures.read_sky(sky)
+    return textures.sky_description(sky or None)
 
 
 def tdmpc_config(config: RunConfig, preset: str) -> Any:
