@@ -497,6 +497,33 @@ def test_task_noise_ranges_default_to_the_paper_and_can_be_set() -> None:
             envs.make_env("cartpole-swingup", noise_range=bad)  # type: ignore[arg-type]
 
 
+def test_meta_world_noise_range_is_the_papers_and_the_readmes_is_one_flag(tmp_path) -> None:
+    """The paper's U(400, 500) by default (Meta-World "reuses the setup" of the image tasks);
+    the authors' README command (noise_level_base=500) is `--noise-range 500 600`, passed on to
+    every actor and sent with every request."""
+    import argparse
+
+    from tadpole.actor.config import ActorConfig
+    from tadpole.config import add_arguments, from_args
+    from tadpole.job.argv import JobArgv
+    from tadpole.job.plan import RunConfig, check_config, make_plan
+
+    assert envs.task_spec("mw-door-open").noise_range == (400, 500)
+    default = make_plan(RunConfig(task="mw-door-open", scorer="mock"), cuda=False)
+    assert "--noise-range" not in JobArgv(default, tmp_path).actor(0, "a:1", "b:2")
+    config = RunConfig(task="mw-door-open", scorer="mock", noise_range=(500, 600))
+    check_config(config)
+    argv = JobArgv(make_plan(config, cuda=False), tmp_path).actor(0, "a:1", "b:2")
+    at = argv.index("--noise-range")
+    assert argv[at + 1 : at + 3] == ["500", "600"]
+    parser = argparse.ArgumentParser()
+    add_arguments(parser, ActorConfig)
+    actor = from_args(ActorConfig, parser.parse_args(argv[argv.index("--env") :]))
+    assert actor.noise_range == (500, 600)
+    with pytest.raises(ValueError, match="noise_range"):
+        check_config(RunConfig(task="mw-door-open", noise_range=(600, 500)))
+
+
 # --- plain dm_control suite tasks ------------------------------------------------------------
 
 

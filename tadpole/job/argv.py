@@ -95,6 +95,8 @@ class JobArgv:
             argv += ["--noise-level", c.noise_level]
         if c.sky:
             argv += ["--sky", str(Path(c.sky).resolve())]
+        if c.noise_range:
+            argv += ["--noise-range", *(str(int(v)) for v in c.noise_range)]
         repeat = c.action_repeat or default_action_repeat(c.task)
         if repeat:
             argv += ["--action-repeat", str(repeat)]

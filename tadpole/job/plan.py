@@ -102,6 +102,14 @@ class RunConfig:
             "draw); frame: t drawn per frame"
         },
     )
+    noise_range: tuple[int, int] | None = field(
+        default=None,
+        metadata={
+            "help": "noise-level range LOW HIGH of t for the actors' requests (unset: the "
+            "task's, the paper's [400, 500); the authors' README runs Meta-World with "
+            "--noise-range 500 600)"
+        },
+    )
     sky: str | None = field(
         default=None,
         metadata={
@@ -278,9 +286,11 @@ def check_counts(config: RunConfig) -> None:
 def check_config(config: RunConfig) -> None:
     """Refuse a bad count, task, prompt, variant or model before anything starts: ValueError,
     one line (with close matches for a misspelt name)."""
-    from tadpole.actor.envs import list_tasks
+    from tadpole.actor.envs import check_noise_range, list_tasks
 
     check_counts(config)
+    if config.noise_range is not None:
+        check_noise_range(config.noise_range)
     from tadpole.common.defaults import VARIANTS
 
     tasks = list_tasks()
