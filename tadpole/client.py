@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+import uuid
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,6 +35,7 @@ import numpy as np
 from grpc import aio
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from tadpole.common.batcher import CALLER_HEADER
 from tadpole.common.channels import (
     RETRYABLE,
     SERVICE,
@@ -187,7 +189,7 @@ class _ClientBase:
             max_message_bytes, retry=retry, max_reconnect_backoff_s=max_reconnect_backoff_s
         )
         self._credentials = channel_credentials(tls)
-        self._metadata = auth_metadata(token)
+        self._metadata = (*auth_metadata(token), (CALLER_HEADER, uuid.uuid4().hex))
         self._limits: reward_pb2.Limits | None = None
         if self._credentials is None:
             self.channel = self._grpc.insecure_channel(self.target, options=self._options)

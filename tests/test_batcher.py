@@ -246,3 +246,79 @@ def test_only_the_first_part_can_be_refused_and_a_failing_part_fails_the_whole()
         failing.result(30)
     assert ["p2"] not in fn.batches
     b.close()
+
+
+# -- callers: batches close once every active caller is in ---------------------------------
+
+
+def test_a_lone_caller_never_waits_for_the_delay():
+    """Windows of 60 s would hold an anonymous request; a named lone caller goes at once."""
+    fn = Recorder()
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=60.0, max_queue=10, settle_s=60.0)
+    for i in range(3):
+        assert b.submit(i, caller="A").result(30) == f"done:{i}"
+    assert fn.batches == [[0], [1], [2]]
+    b.close()
+
+
+def test_a_batch_waits_for_each_caller_of_the_last_batches_then_closes_at_once():
+    fn = Recorder()
+    fn.gate.clear()
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=60.0, max_queue=10, settle_s=60.0)
+    warm = b.submit("warm", caller="A")
+    assert fn.entered.wait(30)
+    a1, b1 = b.submit("a1", caller="A"), b.submit("b1", caller="B")
+    fn.gate.set()
+    assert warm.result(30) == "done:warm"
+    assert (a1.result(30), b1.result(30)) == ("done:a1", "done:b1")  # both in: went at once
+    a2 = b.submit("a2", caller="A")  # B is expected: the batch stays open for it
+    b2 = b.submit("b2", caller="B")
+    assert (a2.result(30), b2.result(30)) == ("done:a2", "done:b2")
+    assert fn.batches == [["warm"], ["a1", "b1"], ["a2", "b2"]]
+    b.close()
+
+
+def test_a_caller_that_went_away_is_waited_for_at_most_two_batches():
+    fn = Recorder()
+    fn.gate.clear()
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.0, max_queue=10, settle_s=0.01)
+    b.submit("warm", caller="A")
+    assert fn.entered.wait(30)
+    pair = [b.submit("a0", caller="A"), b.submit("b0", caller="B")]
+    fn.gate.set()
+    assert [f.result(30) for f in pair] == ["done:a0", "done:b0"]
+    for i in range(2):  # B is gone: each of these waits out the short settle, then goes
+        assert b.submit(f"a{i + 1}", caller="A").result(30) == f"done:a{i + 1}"
+    assert set().union(*b._recent) == {"A"}  # B is no longer expected
+    assert fn.batches[-2:] == [["a1"], ["a2"]]
+    b.close()
+
+
+def test_both_protocols_name_their_callers(serve):
+    """A client id header wins; without it the connection's peer names the caller."""
+    from tadpole.common.batcher import CALLER_HEADER, grpc_caller, http_caller
+
+    class Context:
+        def __init__(self, metadata):
+            self.metadata = metadata
+
+        def invocation_metadata(self):
+            return self.metadata
+
+        def peer(self):
+            return "ipv4:127.0.0.1:5000"
+
+    assert grpc_caller(Context(((CALLER_HEADER, "x" * 100),))) == "id:" + "x" * 64
+    assert grpc_caller(Context(())) == "peer:ipv4:127.0.0.1:5000"
+    assert http_caller({CALLER_HEADER: "abc"}, ("127.0.0.1", 5)) == "id:abc"
+    assert http_caller({}, ("127.0.0.1", 5)) == "peer:127.0.0.1:5"
+
+
+def test_a_lone_grpc_client_never_waits_for_the_settle_window(serve, frames):
+    """Through the real server: with 60 s windows, only caller tracking lets these return."""
+    from tadpole.client import RewardClient
+
+    server = serve(scorer="mock", max_delay_ms=60_000.0, settle_ms=60_000.0)
+    with RewardClient(f"127.0.0.1:{server.port}", timeout_s=30) as client:
+        for i in range(3):
+            assert len(client.score(frames[:1], "a person standing", [i]).rewards) == 1

@@ -1,17 +1,71 @@
 """Batching gain: C concurrent clients sending single frames to a mock server with a simulated
-per-batch latency (a GPU forward pass stand-in), with dynamic batching against --max-batch 1.
+per-batch latency (a GPU forward pass stand-in), with dynamic batching against --max-batch 1,
+in alternating rounds. Prints the gain (median and range), the histogram of batch sizes (from
+the server's /metrics), and a lone client's latency on both servers (batching must add no wait
+for it).
 
-    tadpole bench batching [--clients 16] [--latency-ms 20] [--seconds 5] [--size 64]
-        [--max-delay-ms 5] [--settle-ms MS]
+    tadpole bench batching [--clients 16] [--latency-ms 20] [--seconds 4] [--rounds 3]
+        [--size 64] [--max-delay-ms 5] [--settle-ms MS]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import socket
+import statistics
+import time
+import urllib.request
+from dataclasses import dataclass
 
 import numpy as np
 
 from tadpole.benchmarks.common import closed_loop, served
+
+PROMPT = "a person standing"
+
+
+@dataclass
+class Round:
+    fps: float
+    buckets: dict[float, int]
+    """Model calls with at most `le` frames (cumulative, the server's power-of-2 buckets)."""
+    frames_per_call: float
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def batch_histogram(metrics_port: int) -> tuple[dict[float, int], float, float]:
+    """(cumulative buckets, sum, count) of tadpole_batch_units from the server's /metrics."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=30) as r:
+        text = r.read().decode()
+    buckets = {
+        float(le): int(float(n))
+        for le, n in re.findall(r'^tadpole_batch_units_bucket\{le="([^"]+)"\} (\S+)$', text, re.M)
+        if le != "+Inf"
+    }
+    total = float(re.search(r"^tadpole_batch_units_sum (\S+)$", text, re.M).group(1))
+    count = float(re.search(r"^tadpole_batch_units_count (\S+)$", text, re.M).group(1))
+    return buckets, total, count
+
+
+def server_args(max_batch: int, latency_ms: float, delay_ms: float, settle_ms: float | None):
+    return [
+        "--scorer",
+        "mock",
+        "--mock-latency-ms",
+        str(latency_ms),
+        "--max-batch",
+        str(max_batch),
+        "--max-delay-ms",
+        str(delay_ms),
+        *(["--settle-ms", str(settle_ms)] if settle_ms is not None else []),
+    ]
 
 
 def measure(
@@ -23,35 +77,63 @@ def measure(
     delay_ms: float,
     single_thread: bool = True,
     settle_ms: float | None = None,
-) -> float:
-    """Frames/s for `clients` closed-loop clients against one server."""
+) -> Round:
+    """Frames/s for `clients` closed-loop clients against one server, and its batch sizes."""
     from tadpole.client import RewardClient
 
     frame = np.random.default_rng(0).integers(0, 256, (size, size, 3), dtype=np.uint8)
-    args = [
-        "--scorer",
-        "mock",
-        "--mock-latency-ms",
-        str(latency_ms),
-        "--max-batch",
-        str(max_batch),
-        "--max-delay-ms",
-        str(delay_ms),
-        *(["--settle-ms", str(settle_ms)] if settle_ms is not None else []),
-    ]
+    port = free_port()
+    args = [*server_args(max_batch, latency_ms, delay_ms, settle_ms), "--metrics-port", str(port)]
     # One torch thread in the server: the mock's tiny tensors gain nothing from more, and
     # spinning intra-op threads steal the 2 cores from the clients' gRPC calls.
     with served(*args, env={"OMP_NUM_THREADS": "1"} if single_thread else None) as address:
         pool = [RewardClient(address) for _ in range(clients)]
         try:
             for c in pool:  # connect and warm every channel
-                c.score(frame, "a person standing", [0])
-            return closed_loop(
-                clients, seconds, lambda i: len(pool[i].score(frame, "a person standing").rewards)
-            )
+                c.score(frame, PROMPT, [0])
+            before, sum0, count0 = batch_histogram(port)
+            fps = closed_loop(clients, seconds, lambda i: len(pool[i].score(frame, PROMPT).rewards))
+            after, sum1, count1 = batch_histogram(port)
         finally:
             for c in pool:
                 c.close()
+    buckets = {le: after[le] - before.get(le, 0) for le in after}
+    calls = count1 - count0
+    return Round(fps, buckets, (sum1 - sum0) / calls if calls else 0.0)
+
+
+def lone_latency(max_batch: int, latency_ms: float, calls: int, a) -> list[float]:
+    """Milliseconds per call of one client alone, back to back."""
+    from tadpole.client import RewardClient
+
+    frame = np.random.default_rng(0).integers(0, 256, (a.size, a.size, 3), dtype=np.uint8)
+    env = {"OMP_NUM_THREADS": "1"}
+    with served(*server_args(max_batch, latency_ms, a.max_delay_ms, a.settle_ms), env=env) as addr:
+        with RewardClient(addr) as client:
+            client.score(frame, PROMPT, [0])
+            out = []
+            for _ in range(calls):
+                started = time.perf_counter()
+                client.score(frame, PROMPT)
+                out.append((time.perf_counter() - started) * 1000.0)
+    return out
+
+
+def histogram_lines(buckets: dict[float, int]) -> list[str]:
+    """Power-of-2 buckets as 'a-b frames: n calls (share)' lines, empty buckets left out."""
+    total = max(buckets.values(), default=0)
+    lines, below, low = [], 0, 1
+    for le in sorted(buckets):
+        n = buckets[le] - below
+        if n:
+            span = f"{low}" if low == int(le) else f"{low}-{int(le)}"
+            lines.append(f"    {span:>7} frames: {n:6d} calls ({n / total:5.1%})")
+        below, low = buckets[le], int(le) + 1
+    return lines
+
+
+def spread(values: list[float]) -> str:
+    return f"{statistics.median(values):8.1f} (range {min(values):.1f}-{max(values):.1f})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,12 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         default=20.0,
         help="mock model time per batch (default: %(default)s)",
     )
-    p.add_argument(
-        "--seconds",
-        type=float,
-        default=5.0,
-        help="length of each measurement (default: %(default)s)",
-    )
+    p.add_argument("--seconds", type=float, default=4.0, help="per measurement")
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds of each setting")
     p.add_argument("--size", type=int, default=64, help="frame side in pixels")
     p.add_argument(
         "--max-batch",
@@ -95,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         "--settle-ms",
         type=float,
         default=None,
-        help="the server's --settle-ms (unset: its default, 3 ms)",
+        help="the server's --settle-ms (unset: its default)",
     )
     p.add_argument(
         "--server-threads",
@@ -103,21 +181,35 @@ def main(argv: list[str] | None = None) -> int:
         default="one",
         help="torch threads in the server: one (OMP_NUM_THREADS=1) or torch's default",
     )
+    p.add_argument("--lone-calls", type=int, default=200, help="calls of the lone client")
     a = p.parse_args(argv)
     one = a.server_threads == "one"
     rest = (a.seconds, a.size, a.max_delay_ms, one, a.settle_ms)
-    unbatched = measure(1, a.clients, a.latency_ms, *rest)
-    batched = measure(a.max_batch, a.clients, a.latency_ms, *rest)
-    settle = "default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
+    plain, batched = [], []
+    for _ in range(a.rounds):
+        plain.append(measure(1, a.clients, a.latency_ms, *rest))
+        batched.append(measure(a.max_batch, a.clients, a.latency_ms, *rest))
+    gains = [b.fps / u.fps for u, b in zip(plain, batched, strict=True)]
+    settle = "server default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
     print(
         f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
         f"{a.latency_ms:g} ms/batch, max delay {a.max_delay_ms:g} ms, settle {settle}, "
-        f"server torch threads: {a.server_threads}"
+        f"server torch threads: {a.server_threads}; {a.rounds} alternating rounds of "
+        f"{a.seconds:g} s"
     )
-    print(f"  --max-batch 1:  {unbatched:8.1f} frames/s")
-    print(f"  --max-batch {a.max_batch}: {batched:8.1f} frames/s")
-    print(f"  batching gain:  {batched / unbatched:8.1f}x (target >= 10x)")
+    print(f"  --max-batch 1:  {spread([r.fps for r in plain])} frames/s")
+    print(f"  --max-batch {a.max_batch}: {spread([r.fps for r in batched])} frames/s")
+    print(f"  batching gain:  {spread(gains)}x (target >= 12x quiet, >= 10x at load ~4)")
+    last = batched[-1]
+    print(f"  batch sizes, last round ({last.frames_per_call:.1f} frames per model call):")
+    for line in histogram_lines(last.buckets):
+        print(line)
     ceiling = measure(a.max_batch, a.clients, 0.0, *rest)
-    print(f"  call ceiling (same load, 0 ms model): {ceiling:8.1f} frames/s; the gain can't pass")
-    print(f"  ceiling / unbatched = {ceiling / unbatched:.1f}x on this machine")
+    print(f"  call ceiling (same load, 0 ms model): {ceiling.fps:8.1f} frames/s")
+    lone_plain = lone_latency(1, a.latency_ms, a.lone_calls, a)
+    lone_batched = lone_latency(a.max_batch, a.latency_ms, a.lone_calls, a)
+    for name, ms in (("--max-batch 1", lone_plain), (f"--max-batch {a.max_batch}", lone_batched)):
+        q = np.percentile(ms, [50, 99])
+        print(f"  lone client, {name}: p50 {q[0]:6.1f} ms, p99 {q[1]:6.1f} ms")
+    print(f"  load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     return 0

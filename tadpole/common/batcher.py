@@ -3,7 +3,17 @@
 Requests queue up; one worker thread takes the first, waits up to `max_delay_s` (counted from
 when that first request was queued) for more, up to `max_batch` units, and calls the batched
 function once. With `idle_s` set, a batch also closes once no new request has arrived for that
-long, so a lone request waits only `idle_s`. The queue is bounded (`QueueFull` when it is
+long, so a lone request waits only `idle_s`.
+
+With `settle_s` set, the next batch stays open that long after each model call, so the
+clients just answered can send again and join it. Requests that name their `caller` (a key
+per client: the servers pass the client's id or its peer) are batched by who is active, not
+by the clock alone: the callers of the last two batches are the ones expected, and a batch
+closes as soon as every one of them has a request in it (so a lone client never waits), when
+it is full, or when the wait above ends for the missing ones (a client that went away costs at
+most two such waits). This is how dynamic batchers that wait for known-active clients fill
+their batches: closed-loop clients answered by one model call come back into one batch
+instead of splitting into groups that take turns. The queue is bounded (`QueueFull` when it is
 full), expired requests are dropped before they are computed, and a batch that fails is
 retried request by request so one bad request cannot spoil the others. Results come back as
 `concurrent.futures.Future`s, which thread-pool servers wait on and asyncio servers wrap.
@@ -14,13 +24,35 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
 R = TypeVar("R")
+
+
+CALLER_HEADER = "tadpole-caller"
+"""Call metadata (gRPC) or header (HTTP) naming the client object a request came from: one
+random id per client, so clients sharing a connection (gRPC shares one per process and
+target) are still told apart by `caller`."""
+
+
+def grpc_caller(context) -> str:
+    """The `caller` of a gRPC call: its CALLER_HEADER (cut to 64 characters), else its peer."""
+    for key, value in context.invocation_metadata() or ():
+        if key == CALLER_HEADER:
+            return "id:" + str(value)[:64]
+    return "peer:" + context.peer()
+
+
+def http_caller(headers, client: tuple[str, int] | None) -> str:
+    """The `caller` of an HTTP request: its CALLER_HEADER, else its connection's address."""
+    value = headers.get(CALLER_HEADER)
+    if value:
+        return "id:" + value[:64]
+    return f"peer:{client[0]}:{client[1]}" if client else "peer:?"
 
 
 class QueueFull(RuntimeError):
@@ -41,6 +73,7 @@ class _Pending(Generic[T, R]):
     size: int
     deadline: float | None  # time.monotonic() seconds
     queued_at: float
+    caller: Hashable | None = None
     future: Future[R] = field(default_factory=Future)
 
 
@@ -82,6 +115,8 @@ class DynamicBatcher(Generic[T, R]):
         self.idle_s = idle_s
         self.settle_s = settle_s
         self._last_done = 0.0
+        self._recent: deque[frozenset[Hashable]] = deque(maxlen=2)
+        """The callers of the last two batches: the ones a new batch expects."""
         self.on_batch = on_batch
         self.stats = BatcherStats()
         self._queue: deque[_Pending[T, R]] = deque()
@@ -95,12 +130,19 @@ class DynamicBatcher(Generic[T, R]):
         """Requests waiting, not yet taken into a batch."""
         return len(self._queue)
 
-    def submit(self, payload: T, size: int = 1, deadline: float | None = None) -> Future[R]:
-        """Queue one payload of `size` units; `deadline` is a time.monotonic() instant.
+    def submit(
+        self,
+        payload: T,
+        size: int = 1,
+        deadline: float | None = None,
+        caller: Hashable | None = None,
+    ) -> Future[R]:
+        """Queue one payload of `size` units; `deadline` is a time.monotonic() instant;
+        `caller` names the client it came from (see the module docstring).
 
         Raises QueueFull when `max_queue` requests are waiting.
         """
-        pending: _Pending[T, R] = _Pending(payload, size, deadline, time.monotonic())
+        pending: _Pending[T, R] = _Pending(payload, size, deadline, time.monotonic(), caller)
         with self._cond:
             if self._closed:
                 raise BatcherClosed("the batcher is closed")
@@ -117,6 +159,7 @@ class DynamicBatcher(Generic[T, R]):
         sizes: Sequence[int],
         join: Callable[[list[R]], R],
         deadline: float | None = None,
+        caller: Hashable | None = None,
     ) -> Future[R]:
         """Queue a large request cut into `parts`, one part at a time; `join` merges the results.
 
@@ -128,13 +171,15 @@ class DynamicBatcher(Generic[T, R]):
         if len(parts) != len(sizes) or not parts:
             raise ValueError("give one size per part, and at least one part")
         if len(parts) == 1:
-            return self.submit(parts[0], sizes[0], deadline)
+            return self.submit(parts[0], sizes[0], deadline, caller)
         whole: Future[R] = Future()
         results: list[R] = []
         current: list[Future[R]] = []
 
         def queue(i: int) -> None:
-            pending: _Pending[T, R] = _Pending(parts[i], sizes[i], deadline, time.monotonic())
+            pending: _Pending[T, R] = _Pending(
+                parts[i], sizes[i], deadline, time.monotonic(), caller
+            )
             with self._cond:
                 if self._closed:
                     raise BatcherClosed("the batcher is closed")
@@ -189,7 +234,11 @@ class DynamicBatcher(Generic[T, R]):
         self._thread.join(timeout)
 
     def _take_batch(self) -> list[_Pending[T, R]] | None:
-        """Block for the first request, then gather more until full or the wait is over."""
+        """Block for the first request, then gather more until full or the wait is over.
+
+        The wait ends at the later of `max_delay_s` after the first request and `settle_s`
+        after the last model call (or `idle_s` after the last arrival), or as soon as every
+        caller of the last two batches has a request in, when the requests name callers."""
         with self._cond:
             while not self._queue and not self._closed:
                 self._cond.wait()
@@ -204,8 +253,13 @@ class DynamicBatcher(Generic[T, R]):
             last_arrival = max(
                 self._queue[-1].queued_at if self._queue else 0.0, first.queued_at, time.monotonic()
             )
+            known = first.caller is not None
+            expected: set[Hashable] = set().union(*self._recent) if known else set()
+            present = {first.caller}
             while units < self.max_batch:
                 if not self._queue:
+                    if known and expected <= present:  # everyone active is in: go now
+                        break
                     close_at = until
                     if self.idle_s is not None:
                         close_at = min(until, last_arrival + self.idle_s)
@@ -219,6 +273,7 @@ class DynamicBatcher(Generic[T, R]):
                 nxt = self._queue.popleft()
                 last_arrival = max(last_arrival, nxt.queued_at)
                 batch.append(nxt)
+                present.add(nxt.caller)
                 units += nxt.size
             return batch
 
@@ -236,6 +291,7 @@ class DynamicBatcher(Generic[T, R]):
 
     def _compute(self, batch: list[_Pending[T, R]]) -> None:
         started = time.perf_counter()
+        self._recent.append(frozenset(p.caller for p in batch if p.caller is not None))
         try:
             results = self.fn([p.payload for p in batch])
             if len(results) != len(batch):

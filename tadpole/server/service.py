@@ -22,7 +22,7 @@ import grpc
 import numpy as np
 
 import tadpole
-from tadpole.common.batcher import DynamicBatcher
+from tadpole.common.batcher import DynamicBatcher, grpc_caller
 from tadpole.common.grpc_server import STOP_BOUND_S, GrpcServer
 from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
 from tadpole.common.status import NotReady, Overloaded, abort, deadline_of, time_left
@@ -162,7 +162,9 @@ class ScoringCore:
                     raise InvalidRequest(str(e)) from None
         return job
 
-    def submit(self, job: ScoreJob, deadline: float | None) -> futures.Future[FrameTerms]:
+    def submit(
+        self, job: ScoreJob, deadline: float | None, caller: str | None = None
+    ) -> futures.Future[FrameTerms]:
         """Queue a job, cut into model calls of at most max_batch draws; raises QueueFull.
 
         The parts of a large job are queued one after another, so other requests are computed
@@ -171,7 +173,7 @@ class ScoringCore:
         per_part = max(1, self.config.max_batch // job.noise_samples)  # frames per model call
         parts = job.split(per_part)
         sizes = [p.n * p.noise_samples for p in parts]
-        return self.batcher.submit_parts(parts, sizes, join_terms, deadline=deadline)
+        return self.batcher.submit_parts(parts, sizes, join_terms, deadline, caller)
 
     def warmup(self) -> None:
         """Score one dummy frame so the first real request pays no start-up cost."""
@@ -267,7 +269,7 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
             abort(context, e)
         deadline = deadline_of(context)
         try:
-            future = core.submit(job, deadline)
+            future = core.submit(job, deadline, grpc_caller(context))
         except Exception as e:  # QueueFull, BatcherClosed: the status table says which status
             abort(context, e)
         context.add_callback(future.cancel)  # client gone: drop the work if not started
