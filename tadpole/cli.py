@@ -268,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
         "diffusion models.",
     )
     parser.add_argument("--log-level", default="WARNING", help="Python logging level")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("serve", help="run the gRPC reward server", description=ServeConfig.__doc__)
     add_arguments(p, ServeConfig)

@@ -156,3 +156,53 @@ def test_every_bench_option_has_help():
             # "--flag METAVAR help...": an entry with help has words past the flag's metavars
             described = [w for w in words[1:] if not w.isupper() and not w.startswith("{")]
             assert described, f"tadpole bench {name}: {flag} has no help"
+
+
+def in_pty(argv: list[str], columns: int = 0, cwd=None) -> tuple[int, str]:
+    """Run `argv` on a pseudo-terminal of `columns` columns (0: what CI and some `docker exec
+    -t` give), with no COLUMNS in the environment; its exit code and everything it wrote."""
+    import fcntl
+    import pty
+    import select
+    import struct
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 0, columns, 0, 0))
+    env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
+    proc = subprocess.Popen(argv, stdin=slave, stdout=slave, stderr=slave, env=env, cwd=cwd)
+    os.close(slave)
+    out = b""
+    try:
+        while select.select([master], [], [], 120)[0]:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # the child closed its end
+                break
+            if not chunk:
+                break
+            out += chunk
+    finally:
+        os.close(master)
+    return proc.wait(120), out.decode(errors="replace")
+
+
+@pytest.mark.parametrize(
+    ("argv", "code", "expected"),
+    [
+        (["--help"], 0, "usage: tadpole"),
+        (["serve", "--help"], 0, "--batch-invariant"),
+        (["run", "--help"], 0, "--steps"),
+        (["bench", "--help"], 0, "batching"),
+        (["run", "--no-such-flag"], 2, "unrecognized arguments: --no-such-flag"),
+    ],
+)
+def test_the_cli_in_a_zero_column_terminal(argv, code, expected):
+    """A terminal that reports no width gets the usual 80-column text, not one word a line."""
+    got, out = in_pty([sys.executable, "-m", "tadpole", *argv])
+    assert got == code, out
+    assert expected in out
+    lines = out.splitlines()
+    assert max(len(line) for line in lines) <= 100, out
+    words_alone = [line for line in lines if len(line.split()) == 1 and len(line) < 20]
+    assert len(words_alone) < len(lines) / 4, out
