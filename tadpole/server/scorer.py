@@ -382,7 +382,8 @@ def attach_explanations(
         x = ((x.float().clamp(-1, 1) + 1) * 127.5).round()
         return x.permute(0, 2, 3, 1).to(torch.uint8).cpu().numpy()
 
-    diff = ((cond.float() - uncond.float()).abs().mean(dim=1) / 2).cpu().numpy()  # (D, R, R)
+    c, u = cond.float().clamp(-1, 1), uncond.float().clamp(-1, 1)  # as the images show them
+    diff = ((c - u).abs().mean(dim=1) / 2).cpu().numpy()  # (D, R, R) in [0, 1]
     pics = [image(noised), image(cond), image(uncond)]
     out, start = [], 0
     for job, t in zip(jobs, terms, strict=True):
