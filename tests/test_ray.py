@@ -29,6 +29,7 @@ from tadpole.learner.episode_log import EpisodeLog
 pytestmark = pytest.mark.slow
 
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+ENV["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{ENV.get('PATH', '')}"  # `tadpole`
 
 
 @pytest.fixture(scope="module")
@@ -247,6 +248,29 @@ def test_sigterm_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path):
     check_episodes(run_dir)
     print(f"SIGTERM to exit: {took:.1f} s")
     assert took < 30, f"{took:.0f} s from SIGTERM to exit"
+
+
+@pytest.mark.timeout(1800)
+def test_ray_job_submit_runs_the_job_with_ray_auto(tmp_path):
+    """The way Ray users launch work: `ray job submit -- tadpole run --ray auto ...`; the
+    driver runs under Ray's job server on the head, as the KubeRay RayJob runs it."""
+    run_dir = tmp_path / "run"
+    with LocalRay(base_env=ENV) as local:
+        local.start_node(2, {"gpu_node": 2}, head=True, dashboard=True)
+        local.start_node(3, {"cpu_node": 3})
+        entrypoint = ["tadpole", *job_argv("auto", run_dir)[3:]]  # tadpole run --ray auto ...
+        assert entrypoint[:4] == ["tadpole", "run", "--ray", "auto"]
+        submit = [RAY, "job", "submit", "--address", local.dashboard_url, "--submission-id",
+                  "tadpole-test", "--", *entrypoint]  # fmt: skip
+        out = subprocess.run(submit, env=local.env, capture_output=True, text=True, timeout=1500)
+        output = out.stdout + out.stderr
+        assert out.returncode == 0 and "succeeded" in output, output[-4000:]
+    assert "tadpole run: on Ray" in output, output[-4000:]  # the driver's output, through Ray
+    check_episodes(run_dir)
+    plan = json.loads((run_dir / "run.json").read_text())
+    final = [ep for ep in episodes(run_dir) if ep.actor_id == f"eval.r{plan['incarnation']}"]
+    assert len(final) == plan["eval_episodes"], final
+    assert (run_dir / "checkpoint").exists() and (run_dir / "plot.png").exists()
 
 
 # --- isolation: the bench and this fixture leave a user's own Ray alone ------------------------
