@@ -208,7 +208,7 @@ class RayBackend:
     def _dead_for_good(self, name: str) -> str | None:
         """Why `name` cannot come back (Ray's restarts are used up), else None."""
         starts, why = ray.get(self.registry.failure.remote(name))
-        if starts <= self.restarts.get(name, MAX_RESTARTS):
+        if 0 < starts <= self.restarts.get(name, MAX_RESTARTS):  # 0: its class never loaded
             return None  # Ray restarts it
         return why or f"it died {starts} times"
 
