@@ -41,7 +41,7 @@ log = logging.getLogger("tadpole.server.http")
 
 MAX_HEAD_BYTES = 16 * 1024
 """Largest request head (request line and headers) accepted; larger ones get 431."""
-SPARED_S = 1.0
+SPARED_S = 5.0
 """A new connection that has sent nothing yet is not evicted for this long."""
 
 
@@ -193,7 +193,7 @@ def guarded_protocol(
       score route answers 408 at `body_timeout_s` already; this covers every route).
     - Past `max_connections` open connections, a new one evicts the connection that has been
       waiting for a request head the longest (sparing, for `SPARED_S`, the ones not read yet:
-      up to twice the bound may be open while a burst of new ones is read); when none is
+      up to three times the bound may be open while a burst of new ones is read); when none is
       waiting (every one is in a request), the new one is closed as soon as it is accepted.
     - With `admission` (the app's), a score request past its bound is answered 429 as soon as
       its head is in.
@@ -228,7 +228,7 @@ def guarded_protocol(
                         max_connections,
                     )
                     victim._evict()
-                elif not waiting or len(self.connections) > 2 * max_connections:
+                elif not waiting or len(self.connections) > 3 * max_connections:
                     refused_log(
                         "HTTP: %d connections are in requests; closing new ones", max_connections
                     )
