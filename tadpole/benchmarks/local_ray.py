@@ -110,7 +110,24 @@ class LocalRay:
     ) -> Node:
         """Start a node (the head first) and wait until it runs; RayStartError if it cannot.
         `dashboard`: the head serves Ray's dashboard and job server (`ray job submit`) at
-        `dashboard_url`."""
+        `dashboard_url`. Ray gives its raylet a fixed 30 s to register, which a heavily loaded
+        machine can miss: that one failure is tried once more, on fresh ports."""
+        try:
+            return self._start_node(cpus, resources, head, timeout_s, dashboard)
+        except RayStartError as e:
+            if "timed out during startup" not in str(e):
+                raise
+            self.stop_node(self.nodes.pop())
+            return self._start_node(cpus, resources, head, timeout_s, dashboard)
+
+    def _start_node(
+        self,
+        cpus: float,
+        resources: dict[str, float] | None,
+        head: bool,
+        timeout_s: float,
+        dashboard: bool,
+    ) -> Node:
         if head == bool(self.nodes):
             raise ValueError("the head is the first node, and there is one")
         names = [
@@ -170,7 +187,9 @@ class LocalRay:
             self.dashboard_url = f"http://{self.node_ip}:{ports['dashboard']}"
         else:
             argv += ["--address", self.address]
-        log = Path(self.temp_dir) / f"start-{len(self.nodes)}.log"
+        fd, name = tempfile.mkstemp(prefix="start-", suffix=".log", dir=self.temp_dir)
+        os.close(fd)
+        log = Path(name)
         with open(log, "wb") as out:
             proc = subprocess.Popen(
                 argv, stdout=out, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
