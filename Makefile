@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml setup.py
 	test -d $(VENV) || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[all,ray,dev]"
+	$(BIN)/pip install -q -e ".[all,ray,dev,sb3,rllib,cleanrl]"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -151,9 +151,23 @@ def hf_cache_dir() -> str:
     return str(HF_HUB_CACHE)
 
 
-def resolve_model_dir(model: str, *, required: tuple[str, ...] = ("model_index.json",)) -> Path:
-    """A local diffusers folder for `model`: the folder itself, a shipped model's folder (by
-    its name, `toy-cartpole`: `tadpole.models.PACKAGED`), or a Hub id's local snapshot.
+MODEL_FILES = ("model_index.json", "tadpole.json")
+"""A model folder has one of these at its top: a diffusers pipeline's index, or the spec of a
+model the project made (the toy model; `tadpole.server.diffusion.MODEL_SPEC_FILE`)."""
+
+
+def _missing(folder: Path, required: tuple[str, ...] | None) -> list[str]:
+    """What `folder` lacks: each of `required`, or (None) one of MODEL_FILES."""
+    if required is None:
+        found = any((folder / name).exists() for name in MODEL_FILES)
+        return [] if found else [" or ".join(MODEL_FILES)]
+    return [name for name in required if not (folder / name).exists()]
+
+
+def resolve_model_dir(model: str, *, required: tuple[str, ...] | None = None) -> Path:
+    """A local model folder for `model`: the folder itself, a shipped model's folder (by its
+    name, `toy-cartpole`: `tadpole.models.PACKAGED`), or a Hub id's local snapshot. It must
+    hold `required` (default: a diffusers `model_index.json` or a `tadpole.json`).
 
     Raises ModelNotFoundError naming what was looked for and how to get it.
     """
@@ -161,7 +175,7 @@ def resolve_model_dir(model: str, *, required: tuple[str, ...] = ("model_index.j
 
     path = Path(packaged(model) or model).expanduser()
     if path.exists():
-        missing = [name for name in required if not (path / name).exists()]
+        missing = _missing(path, required)
         if missing:
             raise ModelNotFoundError(
                 f"{path} is not a diffusers model folder: missing {', '.join(missing)}"
@@ -192,7 +206,7 @@ def resolve_model_dir(model: str, *, required: tuple[str, ...] = ("model_index.j
             f"model {model!r} not found: no local folder {str(path)!r} and not in the "
             f"Hugging Face cache at {hf_cache_dir()}; {how}"
         ) from e
-    missing = [name for name in required if not (snapshot / name).exists()]
+    missing = _missing(snapshot, required)
     if missing:
         raise ModelNotFoundError(
             f"model {model!r} in the Hugging Face cache ({snapshot}) is incomplete: missing "
