@@ -163,6 +163,12 @@ def _make_tiny_model(args: argparse.Namespace) -> int:
     from tadpole.server.tiny import make_tiny_model
 
     offline()
+    if args.clip:
+        from tadpole.server.clip import make_tiny_clip
+
+        out = make_tiny_clip(args.dir, seed=args.seed)
+        print(f"wrote a tiny random-weight CLIP (transformers) to {out}")
+        return 0
     if args.video:
         from tadpole.server.video import make_tiny_video_model
 
@@ -335,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="weight initialisation seed")
     p.add_argument("--video", action="store_true", help="write a tiny AnimateDiff pipeline instead")
+    p.add_argument(
+        "--clip", action="store_true", help="write a tiny CLIP for `--scorer clip` instead"
+    )
     p.add_argument(
         "--size",
         default="tiny",

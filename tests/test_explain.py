@@ -207,6 +207,7 @@ def _explain_cli(*args, cwd):
     )
 
 
+@pytest.mark.timeout(900)  # three processes that import torch, on a loaded machine
 def test_the_cli_writes_one_strip_per_noise_level_in_process_and_from_a_server(serve, tmp_path):
     import os
 

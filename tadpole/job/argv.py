@@ -41,7 +41,7 @@ class JobArgv:
             if p.model:
                 argv += ["--video-model", p.model]
         elif p.model:
-            argv += ["--model", p.model]
+            argv += ["--clip-model" if p.scorer == "clip" else "--model", p.model]
         if p.variant:
             argv += ["--variant", p.variant]
         if p.negative_prompt:

@@ -42,11 +42,12 @@ class RunConfig:
             "train_steps; cpu-small: 2000)"
         },
     )
-    scorer: Literal["auto", "mock", "diffusion"] = field(
+    scorer: Literal["auto", "mock", "diffusion", "clip"] = field(
         default="auto",
         metadata={
             "help": "auto: real weights when present, else the shipped toy model for "
-            "cartpole, else the mock scorer (it says which and why)"
+            "cartpole, else the mock scorer (it says which and why); clip: VLM-RM's CLIP "
+            "reward (--model a CLIP folder or Hub id)"
         },
     )
     model: str | None = field(
@@ -213,6 +214,12 @@ def choose_scorer(config: RunConfig, cuda: bool) -> tuple[str, str | None, str]:
     """(scorer, model, why) for the config; `auto` prefers real weights, then the toy model."""
     if config.scorer == "mock":
         return "mock", None, "asked for (--scorer mock)"
+    if config.scorer == "clip":  # VLM-RM's baseline; no video counterpart (see server/clip.py)
+        if config.video:
+            raise ValueError("--scorer clip scores images: it has no --video counterpart")
+        from tadpole.common.defaults import CLIP_MODEL
+
+        return "clip", config.model or CLIP_MODEL, "asked for (--scorer clip)"
     if config.video:  # Video-TADPoLe: an AnimateDiff model, or the mock video scorer
         if config.model:
             return "diffusion", packaged(config.model), "asked for (--video --model)"
@@ -307,7 +314,11 @@ def check_config(config: RunConfig) -> None:
         toy = packaged(config.model) in (None, str(TOY_MODEL)) and cartpole
         if not toy or config.scorer == "mock":
             raise ValueError("--variant contrastive needs --negative-prompt (what to avoid)")
-    if config.model is not None and config.scorer != "mock":
+    if config.model is not None and config.scorer == "clip":
+        from tadpole.server.clip import resolve_clip_dir
+
+        resolve_clip_dir(config.model)  # ModelNotFoundError, one line
+    elif config.model is not None and config.scorer != "mock":
         from tadpole.server.models import resolve_model_dir
 
         resolve_model_dir(config.model)  # ModelNotFoundError (a FileNotFoundError), one line

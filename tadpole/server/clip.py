@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from tadpole.common.defaults import CLIP_MODEL as CLIP_MODEL
 from tadpole.server.models import (
     DType,
+    ModelNotFoundError,
     check_prompt_tokens,
     load_part,
     resolve_device,
@@ -106,7 +107,7 @@ class ClipScorer:
         self.baseline = baseline
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(dtype, self.device)
-        path = resolve_model_dir(model, required=("config.json",))
+        path = resolve_clip_dir(model)
         self.model = load_part(CLIPModel, path, None, self.dtype)
         self.model.requires_grad_(False).eval().to(self.device)
         self.tokenizer = CLIPTokenizer.from_pretrained(path, local_files_only=True)
@@ -205,6 +206,18 @@ class ClipScorer:
                 )
             )
         return out
+
+
+def resolve_clip_dir(model: str) -> Path:
+    """The local folder of a CLIP model (a folder, or a Hub id in the local HF cache); else
+    ModelNotFoundError saying how to get it (`tadpole.server.models.resolve_model_dir`'s)."""
+    try:
+        return resolve_model_dir(model, required=("config.json",))
+    except ModelNotFoundError as e:
+        text = str(e).replace("a diffusers model folder", "a transformers CLIP folder")
+        text = text.replace("`tadpole make-tiny-model DIR`", "`tadpole make-tiny-model DIR --clip`")
+        text = text.replace(", a shipped model (toy-cartpole)", "")
+        raise ModelNotFoundError(text) from None
 
 
 def _preprocessor(path: Path, image_size: int) -> dict:

@@ -72,10 +72,14 @@ def check_policy(config: ServeConfig) -> None:
         if config.token is not None:
             validate_token(config.token)
         check_bind(config.host, config.token, config.insecure_no_token, "score")
-        if "diffusion" in (config.scorer, config.video_scorer):
+        if "diffusion" in (config.scorer, config.video_scorer) or config.scorer == "clip":
             check_device_dtype(config.device, config.dtype)
         if config.scorer == "diffusion":
             resolve_model_dir(config.model, required=())
+        if config.scorer == "clip":
+            from tadpole.server.clip import resolve_clip_dir
+
+            resolve_clip_dir(config.clip_model)
         if config.video_scorer == "diffusion":
             resolve_model_dir(config.video_model, required=())
     except (ValueError, ModelNotFoundError) as e:
@@ -144,7 +148,8 @@ def wait_loaded(server: Any, config: ServeConfig, stop: threading.Event) -> Any:
             continue
         last = time.monotonic()
         if server.core is None:
-            what = f"image scorer ({config.model if config.scorer == 'diffusion' else 'mock'})"
+            model = {"diffusion": config.model, "clip": config.clip_model}.get(config.scorer)
+            what = f"image scorer ({model or 'mock'})"
         else:
             video = config.video_model if config.video_scorer == "diffusion" else "mock"
             what = f"video scorer ({video})"
@@ -183,7 +188,7 @@ def _stop_listener(listener: Any, grace: float) -> None:
 
 
 def _banner(config: ServeConfig, port: int, threads: tuple[int, int, str]) -> None:
-    what = config.model if config.scorer == "diffusion" else config.scorer
+    what = {"diffusion": config.model, "clip": config.clip_model}.get(config.scorer, config.scorer)
     say(f"listening on {config.host}:{port}; loading {config.scorer} scorer ({what})")
     where = {"cores": "all the cores this process may use", "OMP_NUM_THREADS": "OMP_NUM_THREADS"}
     intra, interop, threads_from = threads
