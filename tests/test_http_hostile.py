@@ -209,3 +209,33 @@ def test_a_request_head_over_the_limit_is_431(serve):
             assert big.status_code == 200
     finally:
         http.stop()
+
+
+def test_a_slot_taken_at_the_head_comes_back_when_the_route_never_runs(serve):
+    """A score request that arrives whole takes its slot with its head; a 401 (no token) or a
+    422 (bad query) answered before the route runs gives it back."""
+    server = serve(scorer="mock")
+    app = create_app(lambda: server.core, token="a-token-of-enough-length-0123456789")
+    http = HttpServer(app)
+    port = http.start()
+    try:
+        statuses = []
+        for target in ("/v1/score", "/v1/score?timeout_s=-1"):
+            for _ in range(3):
+                conn = connect(port)
+                request = head(len(BODY), "Connection: close\r\n").replace(
+                    b"/v1/score", target.encode(), 1
+                )
+                if "timeout" in target:
+                    request = request.replace(
+                        b"Host: x\r\n",
+                        b"Host: x\r\nAuthorization: Bearer a-token-of-enough-length-0123456789\r\n",
+                    )
+                conn.sendall(request + BODY)
+                statuses.append(status_of(answer(conn)))
+                conn.close()
+        assert statuses == [401] * 3 + [422] * 3
+        slots = app.state.admission.slots
+        wait_until(lambda: slots.in_use == 0, "every slot came back")
+    finally:
+        http.stop()

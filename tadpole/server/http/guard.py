@@ -66,6 +66,21 @@ class RateLimitedLog:
 # --- scoring in progress -------------------------------------------------------------------
 
 
+class Ticket:
+    """One HTTP scoring slot; `release` frees it once, whoever calls it first (the route when
+    it answers, or the connection when its response is complete or it is lost)."""
+
+    __slots__ = ("_slots",)
+
+    def __init__(self, slots: Slots):
+        self._slots: Slots | None = slots
+
+    def release(self) -> None:
+        slots, self._slots = self._slots, None
+        if slots is not None:
+            slots.release()
+
+
 class HttpAdmission:
     """HTTP scoring requests in progress (body in, waiting for the batcher), bounded (`Slots`).
 
@@ -102,6 +117,11 @@ class HttpAdmission:
 
     def release(self) -> None:
         self.slots.release()
+
+    def ticket(self) -> Ticket:
+        """Take a slot as a `Ticket` (released once), or raise `Reject` when all are taken."""
+        self.take()
+        return Ticket(self.slots)
 
     def early_refusal(self) -> bytes | None:
         """For a score request whose head just arrived: the whole 429 response when every slot
@@ -179,6 +199,16 @@ async def read_body(request: Request, limit: int, budget: BodyBudget, timeout_s:
 _SCORE_HEADS = (b"POST /v1/score ", b"POST /v1/score?")
 
 
+def _content_length(head: bytes) -> int:
+    """A head's Content-Length, or -1 when it has none (or not one plain number)."""
+    for line in head.split(b"\r\n")[1:]:
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            value = value.strip()
+            return int(value) if value.isdigit() else -1
+    return -1
+
+
 def guarded_protocol(
     header_timeout_s: float,
     body_timeout_s: float,
@@ -216,6 +246,8 @@ def guarded_protocol(
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
             self.conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
+            self._shared_state = self.app_state
+            self._ticket: Ticket | None = None
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
@@ -243,23 +275,37 @@ def guarded_protocol(
             ):
                 return
             self._heard = True
-            super().data_received(data)
+            try:
+                super().data_received(data)
+            finally:
+                self.app_state = self._shared_state  # the ticket went with this request only
             self._watch()
 
+        def _free_ticket(self) -> None:
+            if self._ticket is not None:
+                self._ticket.release()
+                self._ticket = None
+
         def _refused_early(self, data: bytes) -> bool:
-            """A score request whose whole head came in one read while every HTTP scoring slot
-            is taken: answered 429 here and closed."""
+            """A score request whose whole head came in one read: answered 429 here and closed
+            while every HTTP scoring slot is taken; else, when its whole body came too, it
+            takes its slot now (handed to the route as `request.state.http_slot`), so that a
+            burst is refused from its first request past the bound."""
             if admission is None or not data.startswith(_SCORE_HEADS):
                 return False
-            if self.conn.trailing_data[0] or b"\r\n\r\n" not in data:
+            end = data.find(b"\r\n\r\n")
+            if self.conn.trailing_data[0] or end < 0:
                 return False
             refusal = admission.early_refusal()
-            if refusal is None:
-                return False
-            self._cancel()
-            self.transport.write(refusal)
-            self.transport.close()
-            return True
+            if refusal is not None:
+                self._cancel()
+                self.transport.write(refusal)
+                self.transport.close()
+                return True
+            if len(data) - end - 4 >= _content_length(data[:end]) >= 0:
+                self._ticket = admission.ticket()
+                self.app_state = {**self._shared_state, "http_slot": self._ticket}
+            return False
 
         def _answer(self, reject: Reject) -> None:
             self._cancel()
@@ -277,11 +323,13 @@ def guarded_protocol(
             return True
 
         def on_response_complete(self) -> None:
+            self._free_ticket()
             super().on_response_complete()
             self._heard = True  # a keep-alive connection waiting for its next head
             self._watch()
 
         def connection_lost(self, exc: Exception | None) -> None:
+            self._free_ticket()
             self._cancel()
             super().connection_lost(exc)
 

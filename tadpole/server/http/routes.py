@@ -43,6 +43,7 @@ from tadpole.server.http.explain import explain_route
 from tadpole.server.http.guard import (
     BodyBudget,
     HttpAdmission,
+    Ticket,
     read_body,
 )
 from tadpole.server.http.schemas import (
@@ -200,7 +201,7 @@ def _score_route(
         deadline = _deadline(time.monotonic(), timeout_s, x_timeout_seconds)
         frames, status = 0, 500
         budget: BodyBudget | None = None
-        slot = False
+        slot: Ticket | None = getattr(request.state, "http_slot", None)  # taken at the head
         try:
             c = current()
             if c is None:
@@ -219,8 +220,8 @@ def _score_route(
                 )
             except ClientDisconnect:
                 raise rejected(futures.CancelledError()) from None
-            admission.take()  # only now: a body still arriving holds no scoring slot
-            slot = True
+            if slot is None:  # only now: a body still arriving holds no scoring slot
+                slot = admission.ticket()
             if len(body) <= INLINE_DECODE_BYTES:
                 job = to_job(body, encoding, c)
             else:
@@ -240,8 +241,8 @@ def _score_route(
             status = e.status
             return _error(e.status, e.detail, e.headers)
         finally:
-            if slot:
-                admission.release()
+            if slot is not None:
+                slot.release()
             if budget is not None:
                 budget.release()
             metrics.observe_request("http", str(status), time.perf_counter() - started, frames)
