@@ -135,3 +135,40 @@ def test_real_width_model_scores_bitwise_alone_and_in_any_batch(real_width_model
     np.testing.assert_array_equal(batch.reward[:1], alone.reward)
     np.testing.assert_array_equal(batch.align[:1], alone.align)
     np.testing.assert_array_equal(batch.rec[:1], alone.rec)
+
+
+# -- the benchmarks that print the mode's cost and the per-frame baseline ----------------------
+
+
+def test_gpu_unet_bench_runs_batched_and_per_frame_both_modes_on_a_tiny_cpu_unet(tmp_path):
+    """`bench gpu-unet --tiny --device cpu`: the GPU script's code path, small enough to test."""
+    import json
+
+    from tadpole.benchmarks.gpu_unet import main
+
+    out = tmp_path / "gpu_unet.json"
+    args = ["--tiny", "--device", "cpu", "--batches", "1", "2", "--iters", "1"]
+    assert main([*args, "--dtypes", "float32", "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["batch"], r["invariant"]) for r in rows] == [
+        (1, "off"),
+        (1, "on"),
+        (2, "off"),
+        (2, "on"),
+    ]
+    for r in rows:
+        assert r["batched_frames_per_s"] > 0 and r["per_frame_frames_per_s"] > 0
+        assert r["gain"] == pytest.approx(
+            r["batched_frames_per_s"] / r["per_frame_frames_per_s"], rel=1e-9
+        )
+
+
+@pytest.mark.slow
+def test_per_frame_bench_prints_the_loop_beside_the_batch_and_invariant_rewards_agree(capsys):
+    from tadpole.benchmarks.per_frame import main
+
+    assert main(["--models", "tiny", "--batches", "2", "--rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "per-frame loop" in out and "invariant / plain, batched" in out
+    assert "batch and per-frame rewards bitwise equal: True" in out
+    assert "load average" in out

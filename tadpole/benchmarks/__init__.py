@@ -10,6 +10,7 @@ import importlib
 BENCHMARKS = {
     "batching": "tadpole.benchmarks.batching",
     "overhead": "tadpole.benchmarks.overhead",
+    "per-frame": "tadpole.benchmarks.per_frame",
     "scoring-core": "tadpole.benchmarks.scoring_core",
     "noise-samples": "tadpole.benchmarks.noise_samples",
     "gpu-unet": "tadpole.benchmarks.gpu_unet",
