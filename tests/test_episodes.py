@@ -349,3 +349,45 @@ def test_bool_bytes_other_than_0_and_1_are_refused_or_normalised():
 def test_an_episode_that_cannot_round_trip_cannot_be_built():
     with pytest.raises(EpisodeError):
         make_episode(episode=True)  # encodes as a msgpack bool, which decode refuses
+
+
+# --- one record format on disk (issue #21 item 4) ------------------------------------------
+
+
+@pytest.mark.parametrize("writer", ["actor --output", "learner log"])
+def test_one_record_format_and_one_reader_for_both_files(tmp_path, writer):
+    """The actor's --output file and the learner's log hold the same checksummed records:
+    either is read by `read_episodes` and by `EpisodeLog`."""
+    from dataclasses import replace
+
+    from tadpole.actor.sinks import ActorStats, EpisodeFile
+    from tadpole.common.episodes import read_episodes
+    from tadpole.learner.episode_log import EpisodeLog
+
+    path = tmp_path / "episodes"
+    eps = [replace(make_episode(), actor_id="a", episode=i) for i in range(3)]
+    if writer == "actor --output":
+        sink = EpisodeFile(path, ActorStats())
+        for ep in eps:
+            sink.put(ep)
+        sink.flush(1.0)
+    else:
+        log = EpisodeLog(path)
+        for ep in eps:
+            log.append(ep)
+        log.close()
+    for back in (list(read_episodes(path)), list(EpisodeLog(path, readonly=True))):
+        assert len(back) == 3
+        for a, b in zip(eps, back, strict=True):
+            assert_same(a, b)
+    data = path.read_bytes()
+    torn = tmp_path / "torn"
+    torn.write_bytes(data[:-10])
+    with pytest.raises(EpisodeError, match="cut short"):
+        list(read_episodes(torn))
+    assert len(list(read_episodes(torn, torn_ok=True))) == 2  # a reader of a file in writing
+    damaged = bytearray(data)
+    damaged[20] ^= 0xFF  # inside the first record's payload
+    (tmp_path / "damaged").write_bytes(bytes(damaged))
+    with pytest.raises(EpisodeError, match="record 0: record at byte 0 fails its checksum"):
+        list(read_episodes(tmp_path / "damaged"))
