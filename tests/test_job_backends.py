@@ -114,7 +114,7 @@ def test_both_backends_end_when_the_learner_is_done_evaluate_and_resume_with_fla
     assert final["episodes"] == "2", out
     # a 0-column terminal gets plain progress lines, not a bar that prints nothing
     assert "tadpole run: " in out and " env steps | episodes " in out, out
-    assert "\r" not in terminal, terminal
+    assert "\r" not in terminal.replace("\r\n", "\n"), terminal  # no bar redrawn in place
 
     again = ["--resume", str(run_dir), "--steps", "300", "--actors", "1", *extra]
     code, out, terminal = tadpole_run(again, env)
@@ -423,3 +423,37 @@ def test_the_plot_puts_each_evaluation_round_at_one_x_and_no_trend_on_single_epi
     rows = [{"env_steps": "1000", "gt_return": "1", "episodes": "1"}]
     assert eval_points([], rows, "gt_return") == ([1000], [1.0])
     assert trend_segments([1, 2, 3], [1.0, 2.0, 3.0], [1, 3, 3]) == [((2, 3), (2.0, 3.0))]
+
+
+# --- the layout -------------------------------------------------------------------------------
+
+
+def test_the_learner_imports_nothing_of_the_job_and_the_job_has_no_import_cycle():
+    code = (
+        "import sys, tadpole.learner.process\n"
+        "print(sorted(m for m in sys.modules if m.startswith('tadpole.job')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+    import ast
+
+    job = Path(__file__).resolve().parent.parent / "tadpole" / "job"
+    graph: dict[str, set[str]] = {}
+    for path in job.glob("*.py"):
+        name = f"tadpole.job.{path.stem}"
+        graph[name] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+                graph[name] |= {n for n in names if n.startswith("tadpole.job.")}
+    graph = {
+        k: {v for v in vs if v in graph and v != "tadpole.job.__init__"} for k, vs in graph.items()
+    }
+
+    def reaches(start: str, goal: str, seen: set[str]) -> bool:
+        return any(n == goal or (n not in seen and reaches(n, goal, seen | {n}))
+                   for n in graph[start])  # fmt: skip
+
+    cycles = [m for m in graph if reaches(m, m, set())]
+    assert cycles == [], cycles
