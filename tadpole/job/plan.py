@@ -418,6 +418,11 @@ FIXED = {
     "variant": "the run's reward is this variant",
     "prompt": "the run's reward is for this prompt",
     "negative_prompt": "the run's reward is against this prompt",
+    "noise_level": "the run's reward draws its noise levels this way",
+    "noise_range": "the run's reward draws its noise levels from this range",
+    "sky": "the run's reward is scored on frames with this sky",
+    "render_size": "the run's reward is scored on frames of this size",
+    "render_quality": "the run's reward is scored on frames of this quality",
     "run_dir": "--resume names the run folder",
 }
 """Flags that cannot change on resume, and why (start a new run to change them)."""
@@ -456,10 +461,6 @@ def resume_plan(run_dir: Path, given: dict[str, Any], cuda: bool | None = None) 
     if "device" in changes:
         auto = "cuda" if (_has_cuda() if cuda is None else cuda) else "cpu"
         plan.device = config.device if config.device != "auto" else auto
-    if "render_size" in changes:
-        plan.render_size = config.render_size
-    if "render_quality" in changes and config.render_quality is not None:
-        plan.render_quality = config.render_quality
     plan.eval_episodes = tdmpc.eval_episodes
     plan.config = dataclasses.asdict(config)
     plan.changed = sorted(changes)
