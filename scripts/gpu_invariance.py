@@ -5,8 +5,11 @@ For the device tool (one short run): builds the real-width random model (SD 2.1'
 with random weights; scores one frame alone and the same frame (same seed) first in a
 batch of 4, in float32, bfloat16 and float16, with the batch-invariant mode off and on.
 Prints one line per case and writes them as JSON to $OUT/gpu_invariance.json if $OUT is set.
+Then `tadpole bench gpu-unet` in bfloat16: the SD 2.1-shaped UNet's batched against per-frame
+frames/s, invariant mode off and on ($OUT/gpu_unet.json).
 
-    python scripts/gpu_invariance.py [--sd21] [--frames 4]
+    python scripts/gpu_invariance.py [--sd21] [--frames 4] [--batches 1 8 32]
+    python scripts/gpu_invariance.py --device cpu --tiny   # the same code, small, on a CPU
 
 Exit code 1 if the invariant mode is not bitwise invariant in some dtype.
 """
@@ -27,6 +30,10 @@ def main() -> int:
     parser.add_argument("--sd21", action="store_true", help="also SD 2.1-base's full UNet")
     parser.add_argument("--frames", type=int, default=4)
     parser.add_argument("--device", default="cuda")
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
+    parser.add_argument(
+        "--tiny", action="store_true", help="the tiny model and a tiny UNet (a CPU check)"
+    )
     args = parser.parse_args()
 
     import numpy as np
@@ -51,8 +58,9 @@ def main() -> int:
     print(f"device: {torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu'}")
     results, bad = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        folder = str(make_tiny_model(Path(tmp) / "rw", size="real-width"))
-        models = ["real-width"] + (["sd21-unet"] if args.sd21 else [])
+        size = "tiny" if args.tiny else "real-width"
+        folder = str(make_tiny_model(Path(tmp) / "rw", size=size))
+        models = [size] + (["sd21-unet"] if args.sd21 else [])
         for model in models:
             for dtype in ("float32", "bfloat16", "float16"):
                 for invariant in (False, True):
@@ -97,6 +105,12 @@ def main() -> int:
     if out:
         Path(out, "gpu_invariance.json").write_text(json.dumps(results, indent=1))
     print("NOT bitwise invariant:" if bad else "bitwise invariant in every dtype", bad or "")
+    from tadpole.benchmarks.gpu_unet import main as unet_throughput
+
+    dtype = "float32" if args.tiny else "bfloat16"  # no native bf16 on most CPUs: slow there
+    unet_args = ["--device", args.device, "--dtypes", dtype, "--batches"]
+    unet_args += [str(b) for b in args.batches] + (["--tiny", "--iters", "1"] if args.tiny else [])
+    unet_throughput(unet_args + (["--out", str(Path(out, "gpu_unet.json"))] if out else []))
     return 1 if bad else 0
 
 

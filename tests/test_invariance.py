@@ -172,3 +172,36 @@ def test_per_frame_bench_prints_the_loop_beside_the_batch_and_invariant_rewards_
     assert "per-frame loop" in out and "invariant / plain, batched" in out
     assert "batch and per-frame rewards bitwise equal: True" in out
     assert "load average" in out
+
+
+@pytest.mark.slow
+def test_gpu_invariance_script_runs_on_a_cpu_with_tiny_shapes(tmp_path):
+    """The script the device tool runs, end to end on a CPU: invariance, then UNet throughput."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "gpu_invariance.py"
+    done = subprocess.run(
+        [sys.executable, str(script), "--device", "cpu", "--tiny", "--frames", "2"]
+        + ["--batches", "1", "2"],
+        env={**os.environ, "OUT": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert "bitwise invariant in every dtype" in done.stdout
+    invariance = json.loads((tmp_path / "gpu_invariance.json").read_text())
+    assert {(r["dtype"], r["invariant"]) for r in invariance} == {
+        (d, m) for d in ("float32", "bfloat16") for m in (False, True)
+    }
+    rows = json.loads((tmp_path / "gpu_unet.json").read_text())["rows"]
+    assert [(r["batch"], r["invariant"]) for r in rows] == [
+        (1, "off"),
+        (1, "on"),
+        (2, "off"),
+        (2, "on"),
+    ]
