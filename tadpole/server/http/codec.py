@@ -57,6 +57,11 @@ def rejected(error: Exception) -> Reject:
     return Reject(status.http, status.detail, status.headers or None)
 
 
+def invalid(reason: str) -> Reject:
+    """A body that cannot be served as sent: 422 with its reason (`status_for`'s InvalidRequest)."""
+    return rejected(InvalidRequest(reason))
+
+
 def media_type(value: str | None) -> str:
     return (value or "").split(";", 1)[0].strip().lower()
 
@@ -74,7 +79,7 @@ def _no_ext(code: int, data: bytes) -> Any:
 
 
 def _decode_body(body: bytes, encoding: Encoding, core: ScoringCore) -> _ScoreRequestFields:
-    """Body bytes -> a type-checked request, or Reject(422)."""
+    """Body bytes -> a type-checked request, or Reject (422, `invalid`)."""
     try:
         if encoding == "json":
             return ScoreRequestJson.model_validate_json(body)
@@ -92,12 +97,12 @@ def _decode_body(body: bytes, encoding: Encoding, core: ScoringCore) -> _ScoreRe
                 max_map_len=len(ScoreRequestMsgpack.model_fields),
             )
         except Exception as e:  # msgpack's errors: ValueError subclasses, TypeError
-            raise Reject(422, f"body is not valid msgpack for this server: {e}") from None
+            raise invalid(f"body is not valid msgpack for this server: {e}") from None
         return ScoreRequestMsgpack.model_validate(obj)
     except ValidationError as e:
-        raise Reject(422, _validation_reason(e)) from None
+        raise invalid(_validation_reason(e)) from None
     except RecursionError:
-        raise Reject(422, "body is nested too deeply") from None
+        raise invalid("body is nested too deeply") from None
 
 
 def to_job(body: bytes, encoding: Encoding, core: ScoringCore) -> ScoreJob:
@@ -107,7 +112,7 @@ def to_job(body: bytes, encoding: Encoding, core: ScoringCore) -> ScoreJob:
         try:
             frames = base64.b64decode(request.frames, validate=True)
         except (binascii.Error, ValueError):
-            raise Reject(422, "frames: not valid base64 (standard alphabet, padded)") from None
+            raise invalid("frames: not valid base64 (standard alphabet, padded)") from None
     else:
         assert isinstance(request, ScoreRequestMsgpack)
         frames = request.frames
