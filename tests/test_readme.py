@@ -124,7 +124,9 @@ def run_example(
     return out.stdout
 
 
-@pytest.mark.parametrize("name", ["score-cli", "client", "gym", "gym-ids", "http", "video"])
+@pytest.mark.parametrize(
+    "name", ["score-cli", "client", "gym", "gym-ids", "http", "video", "explain", "prompts", "clip"]
+)
 def test_an_example_prints_what_the_readme_shows(name, server, tmp_path):
     lang, code, expected = _find(name)
     assert expected is not None
