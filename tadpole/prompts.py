@@ -21,8 +21,9 @@ SOURCE is one of:
 
 It writes prompts.csv and prompts.png to --out and prints the table. It scores on a running
 server (`--server`) or in this process (`--scorer mock`, `--model DIR`, or `--scorer clip
---model DIR`). Frame i of episode e gets seed `seed + 100000 e + i` whatever the prompt, so the
-prompts see the same noise. Progress goes to stderr.
+--model DIR`; without batch invariance, which ranks do not need). Frame i of episode e gets
+seed `seed + 100000 e + i` whatever the prompt, so the prompts see the same noise. Progress
+goes to stderr.
 """
 
 from __future__ import annotations
@@ -407,13 +408,14 @@ def _local_scorer(args: argparse.Namespace) -> Any:
     if not args.model:
         raise ValueError(f"--scorer {args.scorer} needs --model DIR")
     check_device_dtype(args.device, "auto")
+    # batch invariance off: the lab ranks prompts; the last bits of a reward do not matter
     if args.scorer == "clip":
         from tadpole.server.clip import ClipScorer
 
-        return ClipScorer(args.model, device=args.device)
+        return ClipScorer(args.model, device=args.device, batch_invariant=False)
     from tadpole.server.diffusion import DiffusionScorer
 
-    return DiffusionScorer(args.model, device=args.device)
+    return DiffusionScorer(args.model, device=args.device, batch_invariant=False)
 
 
 def run(args: argparse.Namespace) -> int:
