@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 from tadpole.common.defaults import (
+    CLIP_MODEL,
     IMAGE_MODEL,
     MOTION_ADAPTER,
     NOISE_RANGE_IMAGE,
@@ -33,12 +34,27 @@ class ServeConfig:
     differs (`noise_range` for images, `video_noise_range` for video windows).
     """
 
-    scorer: Literal["mock", "diffusion"] = field(
-        default="mock", metadata={"help": "mock (no model, for tests) or diffusion"}
+    scorer: Literal["mock", "diffusion", "clip"] = field(
+        default="mock",
+        metadata={"help": "mock (no model, for tests), diffusion, or clip (VLM-RM's CLIP reward)"},
     )
     model: str = field(
         default=IMAGE_MODEL,
         metadata={"help": "diffusers folder or Hub id in the local HF cache (diffusion scorer)"},
+    )
+    clip_model: str = field(
+        default=CLIP_MODEL,
+        metadata={"help": "transformers CLIP folder or Hub id in the local HF cache (clip scorer)"},
+    )
+    clip_baseline: str = field(
+        default="",
+        metadata={
+            "help": "clip scorer: VLM-RM's baseline prompt, the scene without the goal (a "
+            "contrastive request's negative prompt replaces it)"
+        },
+    )
+    clip_alpha: float = field(
+        default=0.5, metadata={"help": "clip scorer: VLM-RM's alpha in [0, 1] (0: plain CLIP)"}
     )
     host: str = field(default="127.0.0.1", metadata={"help": "address to listen on"})
     port: int = field(default=50051, metadata={"help": "gRPC port (0 picks a free one)"})
