@@ -19,16 +19,14 @@ EXTRAS: dict[str, str] = {
     "matplotlib": "learn",
     "gymnasium": "gym",
     "stable_baselines3": "sb3",
-    "ray": "rllib",
-    "pygame": "gymnasium[classic-control]",
+    "ray": "ray",  # tadpole.integrations.rllib names its own extra, rllib
 }
-"""Top-level module -> the extra that installs it (or, for pygame, gymnasium's own extra)."""
+"""Top-level module -> the extra that installs it. (Gymnasium's classic-control envs need
+pygame: gymnasium says so itself, `pip install "gymnasium[classic-control]"`.)"""
 
 
 def install_command(extra: str) -> str:
-    """The pip command for `extra`: tadpole's extra, or another package's (`pkg[extra]`)."""
-    if "[" in extra:
-        return f"pip install '{extra}'"
+    """The pip commands that install tadpole's `extra`."""
     return f"pip install 'tadpole-rl[{extra}]' (from a clone: pip install '.[{extra}]')"
 
 
@@ -39,8 +37,7 @@ def hint(module: str, extra: str | None = None, what: str = "tadpole") -> str | 
     extra = extra or EXTRAS.get(top)
     if extra is None:
         return None
-    name = f"the {extra!r} extra" if "[" not in extra else repr(extra)
-    return f"{what}: needs {name} ({top} is not installed): {install_command(extra)}"
+    return f"{what}: needs the {extra!r} extra ({top} is not installed): {install_command(extra)}"
 
 
 class MissingExtra(ModuleNotFoundError):
