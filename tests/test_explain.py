@@ -231,3 +231,31 @@ def test_the_cli_writes_one_strip_per_noise_level_in_process_and_from_a_server(s
                        "5000", cwd=root)  # fmt: skip
     assert bad.returncode == 1 and bad.stderr.strip().count("\n") == 0
     assert "noise level 5000" in bad.stderr
+
+
+def test_explain_cells_queue_like_scores_and_a_full_queue_refuses_the_request(serve, frames):
+    from test_server_limits import GatedScorer, wait_until
+
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_batch=8, max_delay_ms=0, max_queue=2)
+    with RewardClient(f"127.0.0.1:{server.port}") as client:
+        one = reward_pb2.ScoreRequest(prompt="p", frames=frames[:1].tobytes(), shape=[1, 64, 64, 3])
+        running = client.stub.Score.future(one, timeout=120)
+        assert scorer.entered.wait(60)  # the model is busy with it
+        with pytest.raises(grpc.RpcError) as e:  # 3 cells, room for 2: refused whole
+            client.stub.Explain(_request(frames[:1], levels=(100, 200, 300)), timeout=60)
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "queue full" in e.value.details()
+        scorer.gate.set()
+        assert len(running.result().rewards) == 1
+        wait_until(lambda: server.core.batcher.depth == 0, "the cancelled cells are dropped")
+        r = client.stub.Explain(_request(frames[:1], levels=(100, 200)), timeout=60)
+        assert [e.noise_level for e in r.explanations] == [100, 200]
+
+
+def test_an_explain_request_over_the_message_limit_is_refused_by_grpc(serve, frames):
+    server = serve(scorer="mock", max_message_mb=0.01)  # 10485 bytes; one frame is 12288
+    with RewardClient(f"127.0.0.1:{server.port}") as client:
+        with pytest.raises(grpc.RpcError) as e:
+            client.stub.Explain(_request(frames[:1]), timeout=30)
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
