@@ -287,3 +287,31 @@ def test_every_window_of_a_video_episode_shares_one_t_and_episodes_differ(path) 
     finally:
         server.stop(0).wait()
         core.close_all()
+
+
+def test_seeds_are_derived_in_one_module_only() -> None:
+    """Actors, gym wrappers and video sessions derive seeds through tadpole.common.seeds; no
+    second hash of seeds (SeedSequence, blake2b) is left beside it."""
+    from pathlib import Path
+
+    import tadpole
+    from tadpole.common import seeds
+
+    root = Path(tadpole.__file__).parent
+    others = [
+        str(p.relative_to(root))
+        for p in root.rglob("*.py")
+        if p.name != "seeds.py" and ("SeedSequence" in p.read_text() or "blake2b" in p.read_text())
+    ]
+    assert others == []
+    tags = {
+        seeds.frame_seed(1, "a", 2, 3),
+        seeds.timestep_seed(1, "a", 2),
+        seeds.video_seed(1, "a", 2),
+        seeds.reset_seed(1, "a", 2),
+        seeds.env_seed(1, "a", 2),
+        seeds.latent_seed(1, 2),
+        seeds.window_seed(1, 2),
+        seeds.session_timestep_seed(1),
+    }
+    assert len(tags) == 8 and all(0 <= s < 2**63 for s in tags)  # kinds never collide
