@@ -1,4 +1,4 @@
-# The TADPoLe Ray cluster on Kubernetes with KubeRay (>= 1.5; ray.io/v1 RayCluster).
+# The TADPoLe Ray cluster on Kubernetes with KubeRay (>= 1.6, for authOptions; ray.io/v1 RayCluster).
 #
 #   # 1. one Secret: Ray's own token (auth_token, Ray >= 2.61 refuses to start without one)
 #   #    and the reward servers' bearer token (token)
