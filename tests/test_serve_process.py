@@ -103,3 +103,58 @@ def test_no_token_beyond_loopback_and_a_taken_port_are_refused_in_one_line():
     assert f"port {port} is in use" in out["taken"][1]
     for _, stderr in out.values():
         assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1
+
+
+def test_a_missing_model_is_refused_before_listening(tmp_path):
+    """Before: `serve` printed "listening on ..." and then refused (issue 27)."""
+    missing = tmp_path / "no-such-model"
+    out = subprocess.run(
+        [*TADPOLE, "serve", "--scorer", "diffusion", "--model", str(missing), "--device", "cpu"]
+        + ["--port", "0"],
+        capture_output=True,
+        text=True,
+        env=clean_env(),
+        timeout=300,
+    )
+    assert out.returncode == 2, out.stderr
+    assert "listening on" not in out.stdout
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "does not exist" in lines[0] and "Traceback" not in lines[0]
+
+
+def test_sigterm_while_the_model_loads_ends_serve(tmp_path):
+    """Before: serve ignored Ctrl-C and SIGTERM until its model had loaded. The model folder's
+    tadpole.json is a FIFO nobody writes, so loading blocks for as long as the test likes."""
+    model = tmp_path / "model"
+    model.mkdir()
+    os.mkfifo(model / "tadpole.json")
+    port_file = tmp_path / "port"
+    server = subprocess.Popen(
+        [*TADPOLE, "serve", "--scorer", "diffusion", "--model", str(model), "--device", "cpu"]
+        + ["--port", "0"]
+        + ["--port-file", str(port_file)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=clean_env(),
+    )
+    try:
+        assert server.stdout is not None
+        for line in server.stdout:  # blocks until the port file is written (or exit: fails)
+            if "Prometheus metrics" in line:
+                break
+        else:
+            raise AssertionError(f"the server exited with {server.wait()} before listening")
+        with grpc.insecure_channel(f"127.0.0.1:{int(port_file.read_text())}") as channel:
+            status = health_pb2_grpc.HealthStub(channel).Check(
+                health_pb2.HealthCheckRequest(service=""), timeout=60
+            )
+        assert status.status == health_pb2.HealthCheckResponse.NOT_SERVING  # still loading
+        server.send_signal(signal.SIGTERM)
+        code = server.wait(timeout=120)
+        rest = server.stdout.read()
+    finally:
+        if server.poll() is None:
+            server.kill()
+            server.wait()
+    assert code == 0 and "shutting down" in rest and "Traceback" not in rest
