@@ -26,21 +26,31 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent import futures
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import grpc
 import numpy as np
 import torch
 
+from tadpole.common.batcher import DynamicBatcher
 from tadpole.common.seeds import VIDEO_NOISE_LEVELS, latent_seed, window_seed, window_timestep_seed
 from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
-from tadpole.common.status import SessionLimit as SessionLimit
-from tadpole.common.status import abort, deadline_of
+from tadpole.common.status import (
+    Expired,
+    InvalidRequest,
+    NotReady,
+    Overloaded,
+    SessionLimit,
+    ShuttingDown,
+    abort,
+    deadline_of,
+)
+from tadpole.common.transport import Admission, is_unparseable, unparseable_reason
+from tadpole.common.wire import WireError, decode_frames
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
-from tadpole.server.batcher import DynamicBatcher
+from tadpole.server.metrics import RequestMetrics
 from tadpole.server.requests import (
     Defaults,
-    InvalidRequest,
     Limits,
     check_prompt,
     parse_reward_params,
@@ -48,7 +58,6 @@ from tadpole.server.requests import (
 )
 from tadpole.server.reward import DEFAULT_VARIANT, RewardVariant
 from tadpole.server.scorer import FrameTerms, ScoreJob, ScorerInfo
-from tadpole.server.transport import Admission, is_unparseable, unparseable_reason
 from tadpole.server.video import (
     ClipScore,
     EncodeJob,
@@ -57,10 +66,6 @@ from tadpole.server.video import (
     score_episode,
 )
 from tadpole.server.windows import ALIGNMENTS, Alignment, SlidingWindowReward, Window
-from tadpole.wire import WireError, decode_frames
-
-if TYPE_CHECKING:
-    from tadpole.server.service import RequestMetrics
 
 log = logging.getLogger("tadpole.server.video")
 
@@ -476,7 +481,7 @@ end the request iterator of a cancelled call before it marks the call cancelled,
 would read as a half-close (INVALID_ARGUMENT) without this wait."""
 
 SCORE_VIDEO_METHOD = "/tadpole.v1.VideoRewardService/ScoreVideo"
-"""Its servicer handles unparseable messages itself (`tadpole.server.transport`)."""
+"""Its servicer handles unparseable messages itself (`tadpole.common.transport`)."""
 
 
 class _Inbox:
@@ -579,28 +584,25 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
         self._lock = threading.Lock()
 
     def _take_stream(self, core: VideoCore) -> str | None:
-        """Count a stream from its first byte: None if it may go on, else why not."""
+        """Count a stream from its first byte: None if it may go on, else why not.
+
+        (Its call slot, the server's bound on scoring calls, is taken by the server's pools.)
+        """
         limit = core.config.video_max_sessions
         with self._lock:
             if self._streams >= limit:
                 return f"{self._streams} video streams are open; the limit is {limit}"
-            if self._admission is not None:
-                refused = self._admission.try_call()
-                if refused is not None:
-                    return refused
             self._streams += 1
             return None
 
     def _end_stream(self) -> None:
         with self._lock:
             self._streams -= 1
-            if self._admission is not None:
-                self._admission.end_call()
 
     def _core(self, context: grpc.ServicerContext) -> VideoCore:
         core = self._ready()
         if core is None:
-            context.abort(grpc.StatusCode.UNAVAILABLE, "the video model is still loading; retry")
+            abort(context, NotReady("the video model is still loading"))
         assert core is not None
         return core
 
@@ -621,7 +623,7 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
             core = self._core(context)
             refused = self._take_stream(core)
             if refused is not None:
-                context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry later")
+                abort(context, SessionLimit(refused))
             try:
                 for response in self._stream(core, request_iterator, context, taken):
                     if response.done:  # recorded before the client can see its end
@@ -649,45 +651,33 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
         def next_message(timeout: float):
             message = inbox.get(timeout, core.closing)
             if message is _STOPPING:
-                context.abort(grpc.StatusCode.UNAVAILABLE, "the server is shutting down")
+                abort(context, ShuttingDown())
             if is_unparseable(message):
-                context.abort(grpc.StatusCode.INVALID_ARGUMENT, unparseable_reason(message))
+                abort(context, InvalidRequest(unparseable_reason(message)))
             return message
 
         try:
             first = next_message(start_s)
             if first is _IDLE:
-                context.abort(
-                    grpc.StatusCode.DEADLINE_EXCEEDED, f"no start message in {start_s:g} s"
-                )
+                abort(context, Expired(f"no start message in {start_s:g} s"))
             if first is _GONE:
                 return
             if first is _CLOSED:
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT, "the stream closed without a start message"
-                )
+                abort(context, InvalidRequest("the stream closed without a start message"))
             if first.WhichOneof("message") != "start":
-                context.abort(
-                    grpc.StatusCode.INVALID_ARGUMENT, "the first message must be a start message"
-                )
+                abort(context, InvalidRequest("the first message must be a start message"))
             session = self._open(core, first.start, context)
             yield video_pb2.VideoResponse(started=_started(session.params))
             while True:
                 message = next_message(idle_s)
                 if message is _GONE:
                     return  # the client went away; finally frees the session
-                if message is _IDLE or message is _CLOSED:
-                    why = (
-                        f"no message for {idle_s:g} s (the session idle limit)"
-                        if message is _IDLE
-                        else "the stream closed before an end message"
-                    )
-                    code = (
-                        grpc.StatusCode.DEADLINE_EXCEEDED
-                        if message is _IDLE
-                        else grpc.StatusCode.INVALID_ARGUMENT
-                    )
-                    context.abort(code, f"{why}; the session was dropped")
+                if message is _IDLE:
+                    why = f"no message for {idle_s:g} s (the session idle limit)"
+                    abort(context, Expired(f"{why}; the session was dropped"))
+                if message is _CLOSED:
+                    why = "the stream closed before an end message"
+                    abort(context, InvalidRequest(f"{why}; the session was dropped"))
                 kind = message.WhichOneof("message")
                 if kind == "frame":
                     finals = self._call(
@@ -707,9 +697,8 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                     )
                     return
                 else:
-                    context.abort(
-                        grpc.StatusCode.INVALID_ARGUMENT,
-                        "start may only be the first message of a stream",
+                    abort(
+                        context, InvalidRequest("start may only be the first message of a stream")
                     )
         finally:
             inbox.stop()
@@ -729,11 +718,11 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 **reward_values(start),
             )
         except InvalidRequest as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+            abort(context, e)
         try:
             session = core.open(params, cancel=context.cancel)
         except SessionLimit as e:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{e}; retry later")
+            abort(context, e)
         context.add_callback(lambda: core.close(session))  # broken stream: free at once
         return session
 
@@ -759,18 +748,13 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
         admission, nbytes = self._admission, len(request.frames)
         if admission is None:
             return self._clip(core, request, context)
-        refused = admission.try_call()
-        if refused is None:
-            refused = admission.try_bytes(nbytes)
-            if refused is not None:
-                admission.end_call()
+        refused = admission.try_bytes(nbytes)  # its call slot: taken by the server's pools
         if refused is not None:
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, f"{refused}; retry with backoff")
+            abort(context, Overloaded(refused))
         try:
             return self._clip(core, request, context)
         finally:
             admission.release_bytes(nbytes)
-            admission.end_call()
 
     def _clip(self, core: VideoCore, request, context: grpc.ServicerContext):
         try:
@@ -790,10 +774,8 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
                 noise_level=request.noise_level,
                 **reward_values(request),
             )
-        except WireError as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
-        except InvalidRequest as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
+        except (WireError, InvalidRequest) as e:
+            abort(context, e)
         result = self._call(context, core.score_clip, frames, params, deadline_of(context))
         return video_pb2.ScoreClipResponse(
             rewards=result.rewards.tolist(), seed=params.seed, windows=len(result.windows)
@@ -833,8 +815,9 @@ def add_video_service(
     """Attach the video servicer to a grpc.server; `ready()` is None while the model loads.
 
     Each open stream holds one of the server's worker threads for its lifetime. It counts
-    against video_max_sessions from its first byte, and, with `admission`, against the
-    server's scoring calls, so that the reserve of threads stays free for health and GetInfo.
+    against video_max_sessions from its first byte, and against the server's work pool (built
+    by `tadpole.common.grpc_server`), so the other pools stay free for health and GetInfo.
+    `admission` bounds the request bytes a ScoreClip holds.
     """
     video_pb2_grpc.add_VideoRewardServiceServicer_to_server(
         VideoRewardServicer(ready, admission, metrics), grpc_server
