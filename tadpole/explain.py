@@ -97,7 +97,7 @@ def strip(frame: np.ndarray, e: dict[str, np.ndarray], label: dict[str, Any]) ->
     top = float(diff.max())
     heat = (diff / top if top > 0 else diff) * 255.0
     heat_rgb = np.stack([heat, heat * 0.55, 255.0 - heat], axis=-1).round().astype(np.uint8)
-    source = Image.fromarray(frame).convert("RGB").resize((r, r), Image.BILINEAR)
+    source = Image.fromarray(frame).convert("RGB").resize((r, r), Image.Resampling.BILINEAR)
     panels = [source, *(Image.fromarray(e[k]) for k in ("noised", "cond", "uncond"))]
     panels.append(Image.fromarray(heat_rgb))
     names = [
@@ -142,14 +142,15 @@ def run(args: argparse.Namespace) -> int:
                 return 1
             if response.synthetic and i == 0:
                 print(f"tadpole explain: {response.note}")
-            for e in response.explanations:
-                arrays = decode_explanation(e, response.resolution)
-                name = out / f"{Path(path).stem}-t{e.noise_level}.png"
-                label = {"t": e.noise_level, "synthetic": response.synthetic}
+            for cell in response.explanations:
+                arrays = decode_explanation(cell, response.resolution)
+                name = out / f"{Path(path).stem}-t{cell.noise_level}.png"
+                label = {"t": cell.noise_level, "synthetic": response.synthetic}
                 strip(frame, arrays, label).save(name)
+                top = float(arrays["difference"].max())
                 print(
-                    f"{name}\tt={e.noise_level}\treward={e.reward:.6f}\talign={e.align:.6g}"
-                    f"\trec={e.rec:.6g}\tmax_diff={float(arrays['difference'].max()):.4f}"
+                    f"{name}\tt={cell.noise_level}\treward={cell.reward:.6f}"
+                    f"\talign={cell.align:.6g}\trec={cell.rec:.6g}\tmax_diff={top:.4f}"
                 )
     finally:
         if callable(close):

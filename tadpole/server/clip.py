@@ -33,6 +33,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -193,7 +194,7 @@ class ClipScorer:
             xs = x[start : start + job.n]  # (n, D)
             start += job.n
             g = self.embed_text(job.prompt)
-            b = self.embed_text(job.negative_prompt if job.contrastive else self.baseline)
+            b = self.embed_text(job.negative_prompt or self.baseline)  # only contrastive has one
             reward = vlmrm_reward(xs, g, b, self.alpha)
             zero = np.zeros(job.n, np.float32)
             out.append(
@@ -225,7 +226,7 @@ def _preprocessor(path: Path, image_size: int) -> dict:
     file = path / "preprocessor_config.json"
     body = json.loads(file.read_text()) if file.exists() else {}
 
-    def side(value: object, key: str) -> int:
+    def side(value: Any, key: str) -> int:
         if isinstance(value, dict):
             return int(value.get(key) or value.get("height") or image_size)
         return int(value) if value else image_size

@@ -242,7 +242,9 @@ def decode_explanation(e: reward_pb2.Explanation, resolution: int) -> dict[str, 
     """One wire Explanation's images as arrays: noised, cond, uncond (R, R, 3) uint8 and
     difference (R, R) float32."""
     r = resolution
-    images = {k: np.frombuffer(getattr(e, k), np.uint8) for k in ("noised", "cond", "uncond")}
-    out = {k: v.reshape(r, r, 3) for k, v in images.items()}
+    out: dict[str, np.ndarray] = {
+        k: np.frombuffer(getattr(e, k), np.uint8).reshape(r, r, 3)
+        for k in ("noised", "cond", "uncond")
+    }
     out["difference"] = np.frombuffer(e.difference, "<f4").reshape(r, r).astype(np.float32)
     return out

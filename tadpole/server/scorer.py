@@ -392,7 +392,10 @@ def attach_explanations(
             continue
         cut = slice(start, start + job.n)
         start += job.n
-        explanation = Explanation(*(p[cut] for p in pics), diff[cut].astype(np.float32), synthetic)
+        x_t_px, cond_px, uncond_px = (p[cut] for p in pics)
+        explanation = Explanation(
+            x_t_px, cond_px, uncond_px, diff[cut].astype(np.float32), synthetic
+        )
         out.append(replace(t, explanation=explanation))
     return out
 
