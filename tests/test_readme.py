@@ -173,7 +173,8 @@ def test_the_parts_run_alone(tmp_path):
     lines = run_example(code, lang, tmp_path, swap, token=None).splitlines()
     for line in expected.splitlines():
         assert line in lines, f"{line!r} not in:\n{lines}"
-    assert (tmp_path / "eps.msgpack").exists()
+    output = re.search(r"--output (\S+)", code)  # the actor's episode file, as the README names it
+    assert output is not None and (tmp_path / output.group(1)).exists()
     assert (tmp_path / "runs" / "by-hand" / "episodes.log").exists()
 
 
@@ -190,23 +191,25 @@ def test_the_run_example_says_it_ends_within_seeding(tmp_path):
 
 
 def _commands(text: str, program: str) -> list[list[str]]:
-    """Every `PROGRAM ...` command line in the README's bash blocks, as argv (comments,
-    continuations, `&`, `&&`, `;` and pipes handled by a shell-like tokenizer)."""
+    """Every `PROGRAM ...` command in the README's bash blocks, as argv: a shell-like
+    tokenizer over each block, so quoted strings may span lines; newlines, `&`, `&&`, `;`
+    and pipes end a command, and `#` starts a comment."""
     import shlex
 
     found = []
     for block in re.findall(r"```bash\n(.*?)\n```", text, re.S):
-        for line in re.sub(r"\\\n\s*", " ", block).splitlines():
-            lexer = shlex.shlex(line, posix=True, punctuation_chars=True)
-            lexer.whitespace_split = True
-            command: list[str] = []
-            for token in [*lexer, ";"]:
-                if token in ("&", "&&", ";", "|", "||"):
-                    if command[:1] == [program]:
-                        found.append(command[1:])
-                    command = []
-                else:
-                    command.append(token)
+        # a comment swallows its line's newline: double them, so one is left to end it
+        source = block.replace("\\\n", " ").replace("\n", "\n\n")
+        lexer = shlex.shlex(source, posix=True, punctuation_chars="|&;\n")
+        lexer.whitespace, lexer.whitespace_split = " \t", True
+        command: list[str] = []
+        for token in [*lexer, "\n"]:
+            if set(token) <= set("|&;\n"):  # a separator
+                if command[:1] == [program]:
+                    found.append(command[1:])
+                command = []
+            else:
+                command.append(token)
     return found
 
 
