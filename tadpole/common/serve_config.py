@@ -89,10 +89,11 @@ class ServeConfig:
         },
     )
     settle_ms: float | None = field(
-        default=3.0,
+        default=20.0,
         metadata={
-            "help": "after a model call, keep the next batch open at least this long, so the "
-            "clients just answered can join it (0: off)"
+            "help": "after a model call, keep the next batch open up to this long, so the "
+            "clients just answered can join it; it closes as soon as every client of the "
+            "last two batches is in, so a lone client never waits (0: off)"
         },
     )
     max_queue: int = field(
