@@ -16,9 +16,9 @@ from PIL import Image
 
 from tadpole.client import RewardClient
 from tadpole.protos import reward_pb2
-from tadpole.server.explain import MAX_EXPLAIN_CELLS, decode_explanation
+from tadpole.server.explain import MAX_EXPLAIN_CELLS, decode_explanation, predicted_x0
 from tadpole.server.mock import MockScorer
-from tadpole.server.scorer import ScoreJob, predicted_x0
+from tadpole.server.scorer import ScoreJob
 
 TOY = "tadpole/models/toy-cartpole"
 

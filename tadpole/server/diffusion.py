@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from diffusers import ConfigMixin, ModelMixin
 from diffusers.configuration_utils import register_to_config
 
+from tadpole.server.explain import attach_explanations, explain_draws, predicted_x0
 from tadpole.server.invariant import make_batch_invariant
 from tadpole.server.models import (
     DType,
@@ -59,13 +60,10 @@ from tadpole.server.scorer import (
     FrameTerms,
     ScoreJob,
     ScorerInfo,
-    attach_explanations,
     contrastive_draws,
     draw_batch_noise,
-    explain_draws,
     frame_index,
     posterior_noise,
-    predicted_x0,
     scatter_draws,
     score_grouped,
     split_terms,
@@ -509,7 +507,6 @@ class FrozenDiffusion:
         """All jobs' frames in one VAE pass, and one model pass per window length."""
         return score_grouped(jobs, self._score_windows)
 
-    score_windows = score
     """The same call, by the name video code used for windows of cached latents."""
 
     def _score_windows(self, jobs: list[ScoreJob]) -> list[FrameTerms]:

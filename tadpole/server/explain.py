@@ -6,7 +6,8 @@ at each noise level becomes one explained `ScoreJob` (one frame, one draw, `expl
 noise range [t, t + 1)), queued on the scoring batcher like any Score part, so it shares model
 calls with other requests. The scorer returns, beside the frame's reward, its `Explanation`:
 the noised input, the denoised predictions with and without the prompt, and their per-pixel
-difference (`tadpole.server.scorer.Explanation`).
+difference (`tadpole.server.scorer.Explanation`), made with the helpers here that the mock and
+diffusion scorers share (`predicted_x0`, `explain_draws`, `attach_explanations`).
 
 Bounds: at most `MAX_EXPLAIN_CELLS` frames x noise levels per request, and the answer must fit
 the server's message limit (each cell carries 3 R x R images and an R x R float map). A scorer
@@ -21,11 +22,12 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
 
 from tadpole.common.status import InvalidRequest, Unsupported
 from tadpole.protos import reward_pb2
 from tadpole.server.requests import reward_values
-from tadpole.server.scorer import FrameTerms, ScoreJob
+from tadpole.server.scorer import Explanation, FrameTerms, ScoreJob
 
 if TYPE_CHECKING:
     from tadpole.server.service import ScoringCore
@@ -37,6 +39,62 @@ SYNTHETIC_NOTE = (
     "synthetic: the mock scorer has no model; its 'predictions' are its pooled 8x8 fake "
     "latents, enlarged, not what a diffusion model denoised"
 )
+
+
+# --- the math the scorers share -----------------------------------------------------------
+
+
+def predicted_x0(x_t: torch.Tensor, eps: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    """The denoised prediction (B, C, h, w): x0 = (x_t - sqrt(1 - a) eps) / sqrt(a), a (B,)."""
+    a = alpha_bar.to(x_t.dtype).reshape(-1, *([1] * (x_t.dim() - 1)))  # (B, 1, 1, 1)
+    return (x_t - (1.0 - a).sqrt() * eps) / a.sqrt()
+
+
+def explain_draws(jobs: Sequence[ScoreJob]) -> torch.Tensor:
+    """Indices (D,) into the flat draws of the draws of explained jobs (one per frame)."""
+    index, start = [], 0
+    for job in jobs:
+        if job.explain:
+            index.append(torch.arange(start, start + job.draws))
+        start += job.draws
+    return torch.cat(index) if index else torch.zeros(0, dtype=torch.int64)
+
+
+def attach_explanations(
+    jobs: Sequence[ScoreJob],
+    terms: list[FrameTerms],
+    noised: torch.Tensor,
+    cond: torch.Tensor,
+    uncond: torch.Tensor,
+    *,
+    synthetic: bool = False,
+) -> list[FrameTerms]:
+    """Each explained job's terms with its `Explanation`; pixels (D, 3, R, R) in [-1, 1] are the
+    explained draws in job order (`explain_draws`)."""
+
+    def image(x: torch.Tensor) -> np.ndarray:  # (D, 3, R, R) [-1, 1] -> (D, R, R, 3) uint8
+        x = ((x.float().clamp(-1, 1) + 1) * 127.5).round()
+        return x.permute(0, 2, 3, 1).to(torch.uint8).cpu().numpy()
+
+    c, u = cond.float().clamp(-1, 1), uncond.float().clamp(-1, 1)  # as the images show them
+    diff = ((c - u).abs().mean(dim=1) / 2).cpu().numpy()  # (D, R, R) in [0, 1]
+    pics = [image(noised), image(cond), image(uncond)]
+    out, start = [], 0
+    for job, t in zip(jobs, terms, strict=True):
+        if not job.explain:
+            out.append(t)
+            continue
+        cut = slice(start, start + job.n)
+        start += job.n
+        x_t_px, cond_px, uncond_px = (p[cut] for p in pics)
+        explanation = Explanation(
+            x_t_px, cond_px, uncond_px, diff[cut].astype(np.float32), synthetic
+        )
+        out.append(replace(t, explanation=explanation))
+    return out
+
+
+# --- the request -------------------------------------------------------------------------
 
 
 def cell_bytes(resolution: int) -> int:

@@ -23,18 +23,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from tadpole.server.explain import attach_explanations, explain_draws, predicted_x0
 from tadpole.server.reward import align_rec
 from tadpole.server.scorer import (
     EncodeJob,
     FrameTerms,
     ScoreJob,
     ScorerInfo,
-    attach_explanations,
     contrastive_draws,
     draw_batch_noise,
-    explain_draws,
     frame_index,
-    predicted_x0,
     scatter_draws,
     score_grouped,
     split_terms,
@@ -121,7 +119,6 @@ class MockScorer:
             time.sleep(max(0.0, self.latency_s - (time.perf_counter() - started)))
         return terms
 
-    score_windows = score
     """The same call, by the name video code used for windows of cached latents."""
 
     def _score_windows(self, jobs: list[ScoreJob]) -> list[FrameTerms]:

@@ -350,56 +350,6 @@ def draw_batch_noise(
     return torch.cat(ts), torch.cat(eps), (torch.stack(vae) if vae else None)
 
 
-def predicted_x0(x_t: torch.Tensor, eps: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
-    """The denoised prediction (B, C, h, w): x0 = (x_t - sqrt(1 - a) eps) / sqrt(a), a (B,)."""
-    a = alpha_bar.to(x_t.dtype).reshape(-1, *([1] * (x_t.dim() - 1)))  # (B, 1, 1, 1)
-    return (x_t - (1.0 - a).sqrt() * eps) / a.sqrt()
-
-
-def explain_draws(jobs: Sequence[ScoreJob]) -> torch.Tensor:
-    """Indices (D,) into the flat draws of the draws of explained jobs (one per frame)."""
-    index, start = [], 0
-    for job in jobs:
-        if job.explain:
-            index.append(torch.arange(start, start + job.draws))
-        start += job.draws
-    return torch.cat(index) if index else torch.zeros(0, dtype=torch.int64)
-
-
-def attach_explanations(
-    jobs: Sequence[ScoreJob],
-    terms: list[FrameTerms],
-    noised: torch.Tensor,
-    cond: torch.Tensor,
-    uncond: torch.Tensor,
-    *,
-    synthetic: bool = False,
-) -> list[FrameTerms]:
-    """Each explained job's terms with its `Explanation`; pixels (D, 3, R, R) in [-1, 1] are the
-    explained draws in job order (`explain_draws`)."""
-
-    def image(x: torch.Tensor) -> np.ndarray:  # (D, 3, R, R) [-1, 1] -> (D, R, R, 3) uint8
-        x = ((x.float().clamp(-1, 1) + 1) * 127.5).round()
-        return x.permute(0, 2, 3, 1).to(torch.uint8).cpu().numpy()
-
-    c, u = cond.float().clamp(-1, 1), uncond.float().clamp(-1, 1)  # as the images show them
-    diff = ((c - u).abs().mean(dim=1) / 2).cpu().numpy()  # (D, R, R) in [0, 1]
-    pics = [image(noised), image(cond), image(uncond)]
-    out, start = [], 0
-    for job, t in zip(jobs, terms, strict=True):
-        if not job.explain:
-            out.append(t)
-            continue
-        cut = slice(start, start + job.n)
-        start += job.n
-        x_t_px, cond_px, uncond_px = (p[cut] for p in pics)
-        explanation = Explanation(
-            x_t_px, cond_px, uncond_px, diff[cut].astype(np.float32), synthetic
-        )
-        out.append(replace(t, explanation=explanation))
-    return out
-
-
 def contrastive_draws(jobs: Sequence[ScoreJob]) -> torch.Tensor:
     """Indices (M_neg,) into the flat window draws of the draws whose job is contrastive."""
     index, start = [], 0
