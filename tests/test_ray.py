@@ -68,6 +68,13 @@ def node_kinds(cluster: LocalRay) -> dict[str, str]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
 def placement(run_dir: Path) -> dict:
     try:
         return json.loads((run_dir / "placement.json").read_text())
@@ -95,7 +102,7 @@ def job_argv(address: str, run_dir: Path, *extra: str, steps: int = 480) -> list
 @pytest.mark.timeout(1500)
 def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_cluster, tmp_path):
     run_dir, log = tmp_path / "run", tmp_path / "run.log"
-    argv = job_argv(ray_cluster.address, run_dir, "--checkpoint-every", "80")
+    argv = job_argv(ray_cluster.address, run_dir, "--checkpoint-every", "80", steps=1600)
     with open(log, "w") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=ray_cluster.env)
     try:
@@ -121,6 +128,16 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_clu
             wait_for(f"{name} restarted by Ray",
                      lambda n=name: placement(run_dir).get(n, {}).get("start", 0) >= 1, proc,
                      log)  # fmt: skip
+        # the Registry dies too (its worker, SIGKILL): Ray restarts it on the driver's node,
+        # from its state in the run folder, so actor-1's restart still gets a new id
+        (registry,) = [
+            pid for pid in ray_cluster.pids() if cmdline(pid).startswith("ray::Registry")
+        ]
+        os.kill(registry, signal.SIGKILL)
+        os.kill(placement(run_dir)["actor-1"]["worker_pid"], signal.SIGKILL)
+        wait_for("actor-1 restarted by Ray",
+                 lambda: placement(run_dir).get("actor-1", {}).get("start", 0) >= 1, proc,
+                 log)  # fmt: skip
         code = proc.wait(timeout=900)
     finally:
         if proc.poll() is None:
@@ -134,13 +151,13 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_clu
         by_actor[ep.actor_id].append(ep.episode)
     for actor, numbers in by_actor.items():  # no gaps, no repeats: nothing lost or doubled
         assert sorted(numbers) == list(range(len(numbers))), (actor, numbers)
-    assert {"actor-0", "actor-0~1", "actor-1"} <= set(by_actor), dict(by_actor)
+    assert {"actor-0", "actor-0~1", "actor-1", "actor-1~1"} <= set(by_actor), dict(by_actor)
     # every incarnation that stopped cleanly delivered exactly what the log holds from it
     for name in ("actor-0", "actor-1", "actor-2"):
         text = (run_dir / "logs" / f"{name}.log").read_text()
         said = [int(n) for n in re.findall(r"tadpole actor: stopped: .*?(\d+) delivered", text)]
         assert said, text[-2000:]
-        clean = "actor-0~1" if name == "actor-0" else name
+        clean = {"actor-0": "actor-0~1", "actor-1": "actor-1~1"}.get(name, name)
         assert said[-1] == len(by_actor.get(clean, [])), (name, said, dict(by_actor))
     assert (run_dir / "checkpoint").exists() and (run_dir / "plot.png").exists()
 
@@ -164,6 +181,7 @@ def test_an_unsatisfiable_request_fails_at_once_naming_the_resource(ray_cluster,
         "all (reward 2 x 1.5, learner 0.5); the cluster has gpu_node=2"
     ], out.stderr
     assert "Traceback" not in out.stderr and not (run_dir / "placement.json").exists()
+    print(f"refused in {took:.1f} s")
     assert took < 60, f"{took:.0f} s to refuse"
 
 
