@@ -86,7 +86,11 @@ def single_env_rewards(client, acts: np.ndarray, reset_seed: int, seed: int) -> 
 
 
 @pytest.mark.skipif(not HAS_SB3, reason="needs the sb3 extra")
-@pytest.mark.parametrize("subprocess_envs", [False, True], ids=["dummy", "subproc"])
+@pytest.mark.parametrize(
+    "subprocess_envs",
+    [False, pytest.param(True, marks=pytest.mark.slow)],  # 3 worker processes: minutes loaded
+    ids=["dummy", "subproc"],
+)
 def test_sb3_vec_env_costs_one_request_per_step_with_the_gym_wrappers_rewards(
     scored, subprocess_envs
 ):
