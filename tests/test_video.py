@@ -161,9 +161,9 @@ def test_windows_batched_together_equal_windows_alone(video_scorer):
         WindowJob(latents[2:6], "a dog walking", 2),
         WindowJob(latents[5:7], PROMPT, 3, noise_range=(500, 501), w_rec=0.0),
     ]
-    together = video_scorer.score_windows(jobs)
+    together = video_scorer.score(jobs)
     for job, terms in zip(jobs, together, strict=True):
-        alone = video_scorer.score_windows([job])[0]
+        alone = video_scorer.score([job])[0]
         np.testing.assert_allclose(terms.reward, alone.reward, atol=1e-5, rtol=0)
         assert terms.reward.shape == (job.n,)
     assert together[2].timesteps.tolist() == [500, 500]
