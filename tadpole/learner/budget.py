@@ -2,11 +2,13 @@
 
 The learner owns "done" for every way it is run (`tadpole run` locally or on Ray, compose):
 it is trained once `train_steps` training env steps are in and the updates owed for them are
-done. It takes no training step past the budget: the episode that crosses it is cut at the
-budget (a time-limit cut, as an episode's end is anyway), and a training episode that arrives
-once the budget is full is acknowledged and dropped, so a run stops at the steps asked for
-however many actors had an episode in flight. Updates start once `seed_steps` are in (the
-official TD-MPC loop), so a budget within seeding owes none.
+done. It trains on no env step past the budget: every episode is logged whole (acknowledged
+episodes are never lost), but the one that crosses the budget enters the replay cut at the
+budget (a time-limit cut, as an episode's end is anyway), and one that arrives once the
+budget is full enters it not at all. So a run stops at the steps asked for however many
+actors had an episode in flight. A resume refills the replay from the log under the budget
+its checkpoint was written with, then goes on under the new one. Updates start once
+`seed_steps` are in (the official TD-MPC loop), so a budget within seeding owes none.
 """
 
 from __future__ import annotations
