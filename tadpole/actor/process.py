@@ -246,7 +246,6 @@ class Actor:
                 try:
                     traces, frames = self._round(n, evaluate, policy, scorer, sink, stop)
                 except Stopped:
-                    self.stats.dropped_rounds += 1
                     break
                 self._finish_round(traces, frames, evaluate, sink)
             self._flush(sink)
@@ -293,7 +292,6 @@ class Actor:
                 sink.wait(POLL_S)
         finally:
             self.stats.paused = False
-            self.stats.paused_s += time.monotonic() - started
         say(f"resumed after {time.monotonic() - started:.1f} s paused", err=True)
 
     def _reset(self, i: int, episode: int) -> np.ndarray:

@@ -29,10 +29,8 @@ class ActorStats:
     eval_episodes: int = 0
     random_steps: int = 0  # env steps whose actions were seed-phase random
     rounds: int = 0
-    dropped_rounds: int = 0  # rounds abandoned at shutdown (never sent)
     paused: bool = False  # waiting for acknowledgements before the next round
     pause_reason: str = ""
-    paused_s: float = 0.0
     text_reward_sum: float = 0.0  # over all steps, for the mean on progress lines
     video_replays: int = 0  # --video episodes replayed to a new session after a broken stream
     last_gt_return: float = math.nan  # mean over the last round's episodes

@@ -86,7 +86,6 @@ class BatcherStats:
     units: int = 0
     expired: int = 0
     rejected: int = 0
-    failed_batches: int = 0
     batch_units: deque[int] = field(default_factory=lambda: deque(maxlen=100_000))
     """Units per batch, most recent last (bounded)."""
 
@@ -297,7 +296,6 @@ class DynamicBatcher(Generic[T, R]):
             if len(results) != len(batch):
                 raise RuntimeError(f"batched fn gave {len(results)} results for {len(batch)}")
         except Exception as e:  # isolate the culprit: retry one by one
-            self.stats.failed_batches += 1
             if len(batch) == 1:
                 batch[0].future.set_exception(e)
                 return

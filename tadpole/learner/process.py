@@ -211,7 +211,6 @@ class Learner:
         self.acted_steps = 0  # training Act rows served: the actors' env steps as they step
         self.past_budget = 0  # training episodes logged once train_steps were in: not trained on
         self.updates = 0
-        self.train_episodes = 0
         self.log_records = 0
         self._ckpt_steps = 0
         self._weights: tuple[int, bytes] = (0, b"")
@@ -346,7 +345,6 @@ class Learner:
         ep = fitted
         self.replay.add_episode(ep.obs, ep.action, self._normalized_reward(ep))
         self.env_steps += ep.steps
-        self.train_episodes += 1
 
     def _normalized_reward(self, ep: Episode) -> np.ndarray:
         """The reward the replay trains on: the episode's, or with `reward_norm` its text
