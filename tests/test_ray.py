@@ -189,7 +189,7 @@ def lost_node_run(local: LocalRay, run_dir: Path, log: Path, mode: str):
     """Start the job, let two episodes in, SIGKILL the CPU node's raylet: (proc, node)."""
     local.start_node(2, {"gpu_node": 2}, head=True)
     node = local.start_node(2, {"cpu_node": 2})
-    argv = job_argv(local.address, run_dir, "--on-node-loss", mode)
+    argv = job_argv(local.address, run_dir, "--on-node-loss", mode, steps=2000)  # outlasts the loss
     with open(log, "w") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=local.env)
     wait_for("two episodes", lambda: len(episodes(run_dir)) >= 2, proc, log)
