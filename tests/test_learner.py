@@ -14,7 +14,6 @@ import time
 import grpc
 import numpy as np
 import pytest
-import torch
 
 from tadpole.common.episodes import Episode, encode_episode
 from tadpole.learner.episode_log import EpisodeLog
@@ -243,25 +242,6 @@ def test_a_sigkilled_learner_loses_no_acknowledged_episode(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-
-
-def test_weights_are_published_as_safetensors_for_actors_that_plan_locally(learner):
-    from safetensors.torch import load
-
-    from tadpole.learner.tdmpc import TDMPC
-
-    server, stub = learner(train=False)
-    weights = stub.GetWeights(learner_pb2.GetWeightsRequest(have_version=0), timeout=10)
-    assert weights.version >= 1 and weights.safetensors
-    local = TDMPC(server.learner.cfg, 5, 1, device="cpu", seed=1)
-    local.load_policy_state_dict(load(weights.safetensors))  # an actor's own planner
-    state = local.policy_state_dict()
-    published = server.learner.agent.policy_state_dict()
-    assert all(torch.equal(state[k], published[k].cpu()) for k in published)
-    current = stub.GetWeights(
-        learner_pb2.GetWeightsRequest(have_version=weights.version), timeout=10
-    )
-    assert current.version == weights.version and not current.safetensors  # nothing to resend
 
 
 def test_act_plans_while_an_update_is_in_progress(learner, monkeypatch):

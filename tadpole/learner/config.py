@@ -328,9 +328,6 @@ class LearnConfig:
             "normalization 'direct' (none: the rewards as the actors sent them)"
         },
     )
-    publish_every: int = field(
-        default=100, metadata={"help": "publish policy weights every N updates (GetWeights)"}
-    )
     train: bool = field(default=True, metadata={"help": "do gradient updates (off: serve only)"})
     fsync: bool = field(default=True, metadata={"help": "fsync the episode log before acks"})
     tensorboard: bool = field(default=True, metadata={"help": "write TensorBoard events"})

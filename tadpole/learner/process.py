@@ -213,7 +213,7 @@ class Learner:
         self.updates = 0
         self.log_records = 0
         self._ckpt_steps = 0
-        self._weights: tuple[int, bytes] = (0, b"")
+        self._plan_version = 0
         self._last_losses: dict[str, float] = {}
         self._rate = _Rate()
         self.check = EpisodeCheck(config.task, self.obs_dim, self.action_dim, self.episode_steps)
@@ -285,6 +285,7 @@ class Learner:
             state = torch.tensor(meta["plan_generator"], dtype=torch.uint8)
             self._plan_generator.set_state(state)
         self._planner = self.agent.planner(self._plan_generator)
+        self._plan_version = self.updates
 
     def checkpoint(self) -> Path:
         """Write a checkpoint; the switch to it is one atomic rename, so a kill at any point
@@ -453,9 +454,8 @@ class Learner:
             losses = self.agent.update(self.replay, step=self.env_steps)
             self._planner = self.agent.planner(self._plan_generator)  # swapped between updates
             self.updates += 1
+            self._plan_version = self.updates
             self._last_losses = losses
-            if self.updates % self.config.publish_every == 0:
-                self._publish()
         self._rate.update()
         return losses
 
@@ -468,29 +468,15 @@ class Learner:
             if self.updates_due() <= 0:
                 self._new_data.wait(timeout)
 
-    def _publish(self) -> None:
-        from safetensors.torch import save
-
-        state = {
-            k: v.detach().cpu().contiguous() for k, v in self.agent.policy_state_dict().items()
-        }
-        self._weights = (self._weights[0] + 1, save(state))
-
     @property
     def weights_version(self) -> int:
-        """The latest published weights' version (0: none yet)."""
-        return self._weights[0]
+        """The version of the model that plans: the update count when it was swapped in."""
+        return self._plan_version
 
     def wake(self) -> None:
         """Wake the training thread (at shutdown)."""
         with self._new_data:
             self._new_data.notify_all()
-
-    def weights(self) -> tuple[int, bytes]:
-        with self._lock:
-            if self._weights[0] == 0:
-                self._publish()
-            return self._weights
 
     def status(self) -> dict[str, float]:
         with self._lock:
@@ -797,12 +783,6 @@ class LearnerServicer(learner_pb2_grpc.LearnerServiceServicer):
             env_steps=self.learner.env_steps,
             request_eval=request_eval,
         )
-
-    def GetWeights(self, request: learner_pb2.GetWeightsRequest, context: grpc.ServicerContext):
-        version, blob = self.learner.weights()
-        if request.have_version == version:
-            return learner_pb2.Weights(version=version)
-        return learner_pb2.Weights(version=version, safetensors=blob)
 
     def GetInfo(self, request: learner_pb2.LearnerInfoRequest, context: grpc.ServicerContext):
         lr = self.learner
