@@ -63,18 +63,20 @@ def _ops() -> dict[str, tuple[torch.nn.Module, tuple[int, ...]]]:
     }
 
 
+@pytest.mark.parametrize("group_norm_as_is", [None, False], ids=["cpu-default", "wrapped"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("name", list(_ops()))
-def test_each_op_at_sd_widths_is_batch_invariant_and_still_the_op(name, dtype):
+def test_each_op_at_sd_widths_is_batch_invariant_and_still_the_op(name, dtype, group_norm_as_is):
+    """Wrapped (off the CPU) or, for GroupNorm on the CPU, as is: bitwise alone and in a batch."""
     plain, shape = _ops()[name]
     plain = plain.to(dtype).eval()
     x = torch.randn(shape, generator=torch.Generator().manual_seed(1)).to(dtype)
     with torch.inference_mode():
         reference = plain(x)
-    invariant = make_batch_invariant(plain)
-    assert isinstance(
-        invariant, BatchInvariantLinear | BatchInvariantConv2d | BatchInvariantGroupNorm
-    )
+    invariant = make_batch_invariant(plain, group_norm_as_is=group_norm_as_is)
+    wrapped = BatchInvariantLinear | BatchInvariantConv2d | BatchInvariantGroupNorm
+    row_wise = isinstance(plain, torch.nn.GroupNorm) and group_norm_as_is is None
+    assert type(invariant) is torch.nn.GroupNorm if row_wise else isinstance(invariant, wrapped)
     alone, in_batch = _alone_and_in_batch(invariant, x)
     torch.testing.assert_close(alone, in_batch, atol=0, rtol=0)
     with torch.inference_mode():
@@ -82,23 +84,31 @@ def test_each_op_at_sd_widths_is_batch_invariant_and_still_the_op(name, dtype):
 
 
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-def test_attention_at_sd_widths_is_batch_invariant_and_still_attention(dtype):
+@pytest.mark.parametrize("width", [320, 640, 1280])
+def test_attention_at_sd_widths_is_batch_invariant_and_still_attention(dtype, width):
+    """Self- and cross-attention at SD's widths and token counts, in batches of 2 to 5."""
     from diffusers.models.attention_processor import Attention
 
     torch.manual_seed(0)
-    attn = Attention(640, cross_attention_dim=1024, heads=10, dim_head=64).to(dtype).eval()
+    tokens = {320: 256, 640: 64, 1280: 16}[width]  # 16x16, 8x8 and 4x4 latents
+    heads = width // 64
+    cross = Attention(width, cross_attention_dim=1024, heads=heads, dim_head=64)
+    own = Attention(width, heads=heads, dim_head=64)
     g = torch.Generator().manual_seed(1)
-    x = torch.randn(5, 64, 640, generator=g).to(dtype)  # (B, L, C): an 8x8 latent's tokens
+    x = torch.randn(5, tokens, width, generator=g).to(dtype)  # (B, L, C)
     text = torch.randn(5, 77, 1024, generator=g).to(dtype)
-    with torch.inference_mode():
-        reference = attn(x, encoder_hidden_states=text)
-    make_batch_invariant(attn)
-    assert isinstance(attn.processor, BatchInvariantAttnProcessor)
-    with torch.inference_mode():
-        alone = attn(x[:1], encoder_hidden_states=text[:1])
-        together = attn(x, encoder_hidden_states=text)
-    torch.testing.assert_close(alone, together[:1], atol=0, rtol=0)
-    torch.testing.assert_close(together, reference)
+    for attn, context in ((cross.to(dtype).eval(), text), (own.to(dtype).eval(), None)):
+        with torch.inference_mode():
+            reference = attn(x, encoder_hidden_states=context)
+        make_batch_invariant(attn)
+        assert isinstance(attn.processor, BatchInvariantAttnProcessor)
+        with torch.inference_mode():
+            alone = attn(x[:1], encoder_hidden_states=None if context is None else context[:1])
+            for n in (2, 3, 5):
+                part = None if context is None else context[:n]
+                together = attn(x[:n], encoder_hidden_states=part)
+                torch.testing.assert_close(alone, together[:1], atol=0, rtol=0)
+        torch.testing.assert_close(together, reference)
 
 
 def test_make_batch_invariant_twice_wraps_attention_once():

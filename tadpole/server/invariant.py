@@ -13,10 +13,14 @@ So every op whose kernel sees the batch runs on pieces of ONE fixed shape, whate
   modules' (B h w, n, K)): its rows in GEMMs of exactly `LINEAR_ROWS` rows, the last padded
   with zero rows. A row's result in a fixed-shape GEMM does not depend on its position or on
   the other rows (checked by `tests/test_invariance.py`).
-- `Conv2d` and `GroupNorm`: one sample at a time (their reductions never cross samples).
+- `Conv2d`: one sample at a time (its reductions never cross samples).
+- `GroupNorm`: one sample at a time off the CPU. On a CPU, as is: its kernel computes each
+  (sample, group) alone, the same in any batch (checked at SD's widths, fp32 and bf16), and
+  running it a sample at a time cost about a fifth of the toy model's time at batch 2.
 - attention (SDPA and its projections): `ATTENTION_TOKENS` query tokens' worth of batch
   entries per call, padded with zero entries: one spatial sample at SD's sizes, many
-  temporal entries (n frames each) in the motion modules.
+  temporal entries (n frames each) in the motion modules. (Plain SDPA passes the op-level
+  check on this CPU but not the real-width model end to end, so it stays chunked.)
 - `LayerNorm`, elementwise ops, softmax: row-wise kernels, no reduction across rows; as is.
 
 The same holds on a GPU (fixed shapes give cuBLAS/cuDNN/SDPA one kernel each);
@@ -141,12 +145,21 @@ class BatchInvariantAttnProcessor:
         return in_fixed_chunks(call, per_call, hidden_states, encoder_hidden_states, mask, temb)
 
 
-def make_batch_invariant(model: torch.nn.Module) -> torch.nn.Module:
-    """Switch a diffusers model, in place, to batch-invariant execution (see the module doc)."""
+def make_batch_invariant(model: torch.nn.Module, *, group_norm_as_is: bool | None = None):
+    """Switch a diffusers model, in place, to batch-invariant execution (see the module doc).
+
+    `group_norm_as_is` leaves GroupNorm as it is: the CPU kernel computes each (sample, group)
+    alone, the same in any batch (`tests/test_invariance.py` checks it at SD's widths and the
+    real-width model end to end), so running it a sample at a time only costs time there.
+    None: as is on a CPU model, one sample at a time elsewhere.
+    """
     from diffusers.models.attention_processor import Attention
 
+    if group_norm_as_is is None:
+        first = next(model.parameters(), None)
+        group_norm_as_is = first is None or first.device.type == "cpu"
     for m in model.modules():
-        if type(m) is torch.nn.GroupNorm:
+        if type(m) is torch.nn.GroupNorm and not group_norm_as_is:
             m.__class__ = BatchInvariantGroupNorm
         elif type(m) is torch.nn.Linear:
             m.__class__ = BatchInvariantLinear
