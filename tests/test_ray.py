@@ -1,5 +1,11 @@
 """`tadpole run --ray` on a real two-node Ray cluster started on this machine.
 
+Placement and restarts (a reward server's, actors' and the Registry's workers SIGKILLed),
+`tadpole scale`, an unsatisfiable request refused up front, the non-head node's raylet
+SIGKILLed (the run ends in one line and `--resume` completes it; or it waits and a signal
+stops it), `ray job submit` with `tadpole run --ray auto`, and the bench and this fixture
+leaving a user's own Ray alone.
+
 The head node stands in for a GPU node (custom resource `gpu_node`), the second node for a CPU
 node (`cpu_node`); both advertise 127.0.0.2 so all traffic stays on loopback. The cluster is
 the test's own (tadpole.benchmarks.local_ray: own temp dir, ports and token), and the test
@@ -243,7 +249,8 @@ def test_a_lost_node_ends_the_run_in_one_line_and_resume_completes_it(tmp_path):
 
 
 @pytest.mark.timeout(1800)
-def test_sigterm_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "Ctrl-C"])
+def test_a_signal_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path, sig):
     run_dir, log = tmp_path / "run", tmp_path / "run.log"
     with LocalRay(base_env=ENV) as local:
         proc = lost_node_run(local, run_dir, log, "wait")
@@ -251,7 +258,7 @@ def test_sigterm_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path):
             wait_for("the line on what the lost actors wait for",
                      lambda: "wait for resources" in log.read_text(), proc, log)  # fmt: skip
             start = time.monotonic()
-            proc.send_signal(signal.SIGTERM)
+            proc.send_signal(sig)
             code = proc.wait(timeout=120)
             took = time.monotonic() - start
         finally:
@@ -264,8 +271,8 @@ def test_sigterm_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path):
     assert " is gone: actor-0, actor-1 wait for resources: they ask for " in said[0], said
     assert "cpu_node=0: no node offers cpu_node" in said[0], said
     check_episodes(run_dir)
-    print(f"SIGTERM to exit: {took:.1f} s")
-    assert took < 30, f"{took:.0f} s from SIGTERM to exit"
+    print(f"{sig.name} to exit: {took:.1f} s")
+    assert took < 30, f"{took:.0f} s from {sig.name} to exit"
 
 
 @pytest.mark.timeout(1800)
