@@ -38,10 +38,10 @@ def place(requests: dict[str, Resources], nodes: dict[str, Resources]) -> dict[s
     out: dict[str, str | None] = {}
     for name in sorted(requests, key=lambda n: (-sum(requests[n].values()), _order(n))):
         request = requests[name]
-        out[name] = next((n for n, f in free.items() if _fits(request, f)), None)
-        if out[name] is not None:
+        out[name] = node = next((n for n, f in free.items() if _fits(request, f)), None)
+        if node is not None:
             for k, v in request.items():
-                free[out[name]][k] = free[out[name]].get(k, 0.0) - v
+                free[node][k] = free[node].get(k, 0.0) - v
     return out
 
 
