@@ -252,9 +252,10 @@ def test_only_the_first_part_can_be_refused_and_a_failing_part_fails_the_whole()
 
 
 def test_a_lone_caller_never_waits_for_the_delay():
-    """Windows of 60 s would hold an anonymous request; a named lone caller goes at once."""
+    """A 60 s settle window would hold an anonymous request; a named lone caller goes at once
+    (its first request finds no window open: nothing was computed yet)."""
     fn = Recorder()
-    b = DynamicBatcher(fn, max_batch=8, max_delay_s=60.0, max_queue=10, settle_s=60.0)
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.0, max_queue=10, settle_s=60.0)
     for i in range(3):
         assert b.submit(i, caller="A").result(30) == f"done:{i}"
     assert fn.batches == [[0], [1], [2]]
@@ -264,7 +265,7 @@ def test_a_lone_caller_never_waits_for_the_delay():
 def test_a_batch_waits_for_each_caller_of_the_last_batches_then_closes_at_once():
     fn = Recorder()
     fn.gate.clear()
-    b = DynamicBatcher(fn, max_batch=8, max_delay_s=60.0, max_queue=10, settle_s=60.0)
+    b = DynamicBatcher(fn, max_batch=8, max_delay_s=0.0, max_queue=10, settle_s=60.0)
     warm = b.submit("warm", caller="A")
     assert fn.entered.wait(30)
     a1, b1 = b.submit("a1", caller="A"), b.submit("b1", caller="B")
@@ -315,10 +316,21 @@ def test_both_protocols_name_their_callers(serve):
 
 
 def test_a_lone_grpc_client_never_waits_for_the_settle_window(serve, frames):
-    """Through the real server: with 60 s windows, only caller tracking lets these return."""
+    """Through the real server: with a 60 s settle, only caller tracking lets these return."""
     from tadpole.client import RewardClient
 
-    server = serve(scorer="mock", max_delay_ms=60_000.0, settle_ms=60_000.0)
+    server = serve(scorer="mock", max_delay_ms=0.0, settle_ms=60_000.0)
     with RewardClient(f"127.0.0.1:{server.port}", timeout_s=30) as client:
         for i in range(3):
             assert len(client.score(frames[:1], "a person standing", [i]).rewards) == 1
+
+
+def test_before_any_caller_is_known_the_clock_gathers_the_first_batch():
+    """The first requests of new callers wait max_delay for company, as anonymous ones do."""
+    fn = Recorder()
+    b = DynamicBatcher(fn, max_batch=2, max_delay_s=60.0, max_queue=10)
+    first = b.submit("a", caller="A")
+    second = b.submit("b", caller="B")  # the batch closes by size, not after 60 s
+    assert (first.result(30), second.result(30)) == ("done:a", "done:b")
+    assert fn.batches == [["a", "b"]]
+    b.close()

@@ -11,9 +11,10 @@ per client: the servers pass the client's id or its peer) are batched by who is 
 by the clock alone: the callers of the last two batches are the ones expected, and a batch
 closes as soon as every one of them has a request in it (so a lone client never waits), when
 it is full, or when the wait above ends for the missing ones (a client that went away costs at
-most two such waits). This is how dynamic batchers that wait for known-active clients fill
-their batches: closed-loop clients answered by one model call come back into one batch
-instead of splitting into groups that take turns. The queue is bounded (`QueueFull` when it is
+most two such waits). Before any caller is known (the first batch), the clock alone decides.
+This is how dynamic batchers that wait for known-active clients fill their batches:
+closed-loop clients answered by one model call come back into one batch instead of
+splitting into groups that take turns. The queue is bounded (`QueueFull` when it is
 full), expired requests are dropped before they are computed, and a batch that fails is
 retried request by request so one bad request cannot spoil the others. Results come back as
 `concurrent.futures.Future`s, which thread-pool servers wait on and asyncio servers wrap.
@@ -252,8 +253,8 @@ class DynamicBatcher(Generic[T, R]):
             last_arrival = max(
                 self._queue[-1].queued_at if self._queue else 0.0, first.queued_at, time.monotonic()
             )
-            known = first.caller is not None
-            expected: set[Hashable] = set().union(*self._recent) if known else set()
+            expected: set[Hashable] = set().union(*self._recent)
+            known = first.caller is not None and bool(expected)  # else: by the clock alone
             present = {first.caller}
             while units < self.max_batch:
                 if not self._queue:
