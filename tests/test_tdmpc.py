@@ -42,6 +42,77 @@ TINY = dataclasses.replace(
 LATE = 10**6  # a step past every schedule: horizon 5, std floor min_std
 
 
+@torch.no_grad()
+def plan_single(
+    agent: TDMPC,
+    obs: torch.Tensor,
+    *,
+    step: int,
+    eval_mode: bool,
+    prev_mean: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The official one-state MPPI loop: obs (obs_dim,) -> action (A,), mean (H, A).
+
+    The test oracle for `agent.plan` (same rule, same draws in the same order, so `plan` on
+    one row with the same generator state gives the same result). `prev_mean` (H', A): the
+    previous plan (None: t0).
+    """
+    cfg, a_dim = agent.cfg, agent.action_dim
+    gen = generator if generator is not None else agent.generator
+    obs = torch.as_tensor(obs, dtype=torch.float32, device=agent.device).reshape(1, -1)
+    if obs.shape[1] != agent.obs_dim:
+        raise ValueError(f"obs must have {agent.obs_dim} values, got {obs.shape[1]}")
+    horizon, floor = cfg.planning_horizon(step), cfg.std_floor(step)
+    s, k, p = cfg.num_samples, cfg.num_elites, cfg.num_pi_trajs
+
+    # Policy trajectories
+    pi_actions = torch.empty((horizon, p, a_dim), device=agent.device)
+    z = agent.model.h(obs).repeat(p, 1)  # (P, L)
+    for t in range(horizon):
+        eps = torch.randn((p, a_dim), generator=gen, device=agent.device)
+        pi_actions[t] = agent.model.pi(z, cfg.min_std, eps)
+        z, _ = agent.model.next(z, pi_actions[t])
+
+    # Initial state and parameters
+    z = agent.model.h(obs).repeat(s + p, 1)  # (S+P, L)
+    mean = torch.zeros((horizon, a_dim), device=agent.device)
+    std = torch.full((horizon, a_dim), cfg.init_std, device=agent.device)
+    if prev_mean is not None:
+        keep = min(horizon, prev_mean.shape[0] - 1)
+        mean[:keep] = prev_mean[1 : 1 + keep]
+
+    for _ in range(cfg.iterations):
+        noise = torch.randn((horizon, s, a_dim), generator=gen, device=agent.device)
+        actions = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
+        actions = torch.cat([actions, pi_actions], dim=1)  # (H, S+P, A)
+
+        g, discount, zt = torch.zeros((s + p, 1), device=agent.device), 1.0, z
+        for t in range(horizon):
+            zt, reward = agent.model.next(zt, actions[t])
+            g = g + discount * reward
+            discount *= cfg.discount
+        eps = torch.randn((s + p, a_dim), generator=gen, device=agent.device)
+        g = g + discount * torch.min(*agent.model.Q(zt, agent.model.pi(zt, cfg.min_std, eps)))
+        value = g.nan_to_num_(0).squeeze(1)  # (S+P,)
+
+        elite_value, elite_idxs = torch.topk(value, k)
+        elite_actions = actions[:, elite_idxs]  # (H, K, A)
+        score = torch.exp(cfg.temperature * (elite_value - elite_value.max()))
+        score = score / score.sum()
+        norm = score.sum() + 1e-9
+        new_mean = (score[None, :, None] * elite_actions).sum(1) / norm  # (H, A)
+        var = (score[None, :, None] * (elite_actions - new_mean.unsqueeze(1)) ** 2).sum(1)
+        std = (var / norm).sqrt().clamp(floor, cfg.init_std)
+        mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
+
+    choice = torch.multinomial(score, 1, generator=gen)
+    action = elite_actions[0, choice[0]]
+    if not eval_mode:
+        action = action + std[0] * torch.randn((a_dim,), generator=gen, device=agent.device)
+    return action.clamp(-1, 1), mean
+
+
 def _episode(rng: np.random.Generator, steps: int, tag: float = 0.0):
     """A random episode: obs (T+1, OBS) with obs[:, 0] = tag and obs[:, 1] = t."""
     obs = rng.standard_normal((steps + 1, OBS)).astype(np.float32)
@@ -350,7 +421,8 @@ def test_batched_plan_equals_per_row_plans_and_the_official_loop(eval_mode):
         )
         assert torch.equal(a_i[0], actions[i]) and torch.equal(m_i[0], mean[i])
         g = torch.Generator().manual_seed(10 + i)
-        a_s, m_s = agent.plan_single(
+        a_s, m_s = plan_single(
+            agent,
             obs[i],
             step=step,
             eval_mode=eval_mode,
@@ -382,7 +454,7 @@ def test_eval_action_is_an_elite_drawn_by_score_without_noise_as_official():
     # The draws are the official loop's, row by row (the final elite choice included).
     a1, _ = agent.plan(obs, step=LATE, eval_mode=True, generators=[
         torch.Generator().manual_seed(3 + i) for i in range(3)])  # fmt: skip
-    a2, _ = agent.plan_single(obs[1], step=LATE, eval_mode=True,
+    a2, _ = plan_single(agent, obs[1], step=LATE, eval_mode=True,
                               generator=torch.Generator().manual_seed(4))  # fmt: skip
     assert torch.equal(a1[1], a2)
     a, _ = agent.plan(obs, step=LATE, eval_mode=False)  # the agent's own generator

@@ -1,5 +1,5 @@
 """TD-MPC learner speed: gradient updates/s, and MPPI planning for 1 state against 8 states
-batched, against the official one-state loop (`plan_single`), all in the same run.
+batched, in the same run.
 
 Random weights and random replay data at the paper's humanoid sizes (67 state values, 21
 actions, 150-step episodes): speed does not depend on what the weights have learned. Runs
@@ -84,15 +84,14 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = _timed(lambda: [agent.update(replay, step=i) for i in range(a.updates)], sync)
     updates_per_s = a.updates / elapsed
 
-    # Planning: batch 1, batch N, and the official one-state loop, alternating.
+    # Planning: batch 1 (one request at a time) and batch N, alternating.
     obs = torch.randn(a.batch, HUMANOID_OBS, generator=torch.Generator().manual_seed(0))
     obs = obs.to(device)
     runs: dict[str, Callable[[], object]] = {
         "batch 1": lambda: agent.plan(obs[:1], step=PLAN_STEP, eval_mode=False),
         f"batch {a.batch}": lambda: agent.plan(obs, step=PLAN_STEP, eval_mode=False),
-        "plan_single": lambda: agent.plan_single(obs[0], step=PLAN_STEP, eval_mode=False),
     }
-    actions = {"batch 1": 1, f"batch {a.batch}": a.batch, "plan_single": 1}
+    actions = {"batch 1": 1, f"batch {a.batch}": a.batch}
     for fn in runs.values():
         fn()  # warm-up
     sync()
@@ -120,10 +119,6 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"  batching gain: {per_action['batch 1'] / per_action[batched]:8.2f}x actions/s, "
         f"{batched} vs batch 1"
-    )
-    print(
-        f"  per-action time, {batched} / plan_single: "
-        f"{per_action[batched] / per_action['plan_single']:6.3f} (lower is better)"
     )
     if a.service_calls:
         act_service(a.preset, a.device, a.batch, a.service_calls, a.threads or 0)

@@ -14,11 +14,11 @@ rows: elites, scores, means and stds are per row. Its random draws come either f
 agent's generator for the whole batch (the default: batched results are then statistically
 equivalent to per-row planning, not the same numbers), or from one generator per row
 (`generators=`): then row i draws exactly what it would draw alone, and on CPU its action and
-plan are bit-identical to planning it alone, and to `plan_single` (the official one-state
-loop) with that generator: `RowLinear` keeps each row's GEMMs the shape they have alone, and
-the other kernels here are row-invariant (the tests check all three agree bit for bit). On
-GPUs the planner runs plain batched GEMMs, which may round differently by batch size: expect
-agreement to float tolerance there, and equal distributions.
+plan are bit-identical to planning it alone, and to the official one-state loop (the tests'
+`plan_single` oracle) with that generator: `RowLinear` keeps each row's GEMMs the shape they
+have alone, and the other kernels here are row-invariant (the tests check all three agree bit
+for bit). On GPUs the planner runs plain batched GEMMs, which may round differently by batch
+size: expect agreement to float tolerance there, and equal distributions.
 
 Checkpoints are safetensors plus a JSON sidecar (`save_checkpoint`, `load_checkpoint`): every
 piece of state is a tensor, nothing is pickled.
@@ -357,76 +357,6 @@ class TDMPC:
             action = action + std[:, 0] * draws.normal((a_dim,), self.device)
         return action.clamp(-1, 1), mean
 
-    @torch.no_grad()
-    def plan_single(
-        self,
-        obs: torch.Tensor,
-        *,
-        step: int,
-        eval_mode: bool,
-        prev_mean: torch.Tensor | None = None,
-        generator: torch.Generator | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The official one-state MPPI loop: obs (obs_dim,) -> action (A,), mean (H, A).
-
-        The reference for `plan` (same rule, same draws in the same order, so `plan` on one
-        row with the same generator state gives the same result) and the per-request
-        baseline of the benchmark. `prev_mean` (H', A): the previous plan (None: t0).
-        """
-        cfg, a_dim = self.cfg, self.action_dim
-        gen = generator if generator is not None else self.generator
-        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device).reshape(1, -1)
-        if obs.shape[1] != self.obs_dim:
-            raise ValueError(f"obs must have {self.obs_dim} values, got {obs.shape[1]}")
-        horizon, floor = cfg.planning_horizon(step), cfg.std_floor(step)
-        s, k, p = cfg.num_samples, cfg.num_elites, cfg.num_pi_trajs
-
-        # Policy trajectories
-        pi_actions = torch.empty((horizon, p, a_dim), device=self.device)
-        z = self.model.h(obs).repeat(p, 1)  # (P, L)
-        for t in range(horizon):
-            eps = torch.randn((p, a_dim), generator=gen, device=self.device)
-            pi_actions[t] = self.model.pi(z, cfg.min_std, eps)
-            z, _ = self.model.next(z, pi_actions[t])
-
-        # Initial state and parameters
-        z = self.model.h(obs).repeat(s + p, 1)  # (S+P, L)
-        mean = torch.zeros((horizon, a_dim), device=self.device)
-        std = torch.full((horizon, a_dim), cfg.init_std, device=self.device)
-        if prev_mean is not None:
-            keep = min(horizon, prev_mean.shape[0] - 1)
-            mean[:keep] = prev_mean[1 : 1 + keep]
-
-        for _ in range(cfg.iterations):
-            noise = torch.randn((horizon, s, a_dim), generator=gen, device=self.device)
-            actions = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1)
-            actions = torch.cat([actions, pi_actions], dim=1)  # (H, S+P, A)
-
-            g, discount, zt = torch.zeros((s + p, 1), device=self.device), 1.0, z
-            for t in range(horizon):
-                zt, reward = self.model.next(zt, actions[t])
-                g = g + discount * reward
-                discount *= cfg.discount
-            eps = torch.randn((s + p, a_dim), generator=gen, device=self.device)
-            g = g + discount * torch.min(*self.model.Q(zt, self.model.pi(zt, cfg.min_std, eps)))
-            value = g.nan_to_num_(0).squeeze(1)  # (S+P,)
-
-            elite_value, elite_idxs = torch.topk(value, k)
-            elite_actions = actions[:, elite_idxs]  # (H, K, A)
-            score = torch.exp(cfg.temperature * (elite_value - elite_value.max()))
-            score = score / score.sum()
-            norm = score.sum() + 1e-9
-            new_mean = (score[None, :, None] * elite_actions).sum(1) / norm  # (H, A)
-            var = (score[None, :, None] * (elite_actions - new_mean.unsqueeze(1)) ** 2).sum(1)
-            std = (var / norm).sqrt().clamp(floor, cfg.init_std)
-            mean = cfg.momentum * mean + (1 - cfg.momentum) * new_mean
-
-        choice = torch.multinomial(score, 1, generator=gen)
-        action = elite_actions[0, choice[0]]
-        if not eval_mode:
-            action = action + std[0] * torch.randn((a_dim,), generator=gen, device=self.device)
-        return action.clamp(-1, 1), mean
-
     # --- learning ---------------------------------------------------------------------------
 
     def _eps(self, n: int) -> torch.Tensor:
@@ -600,8 +530,8 @@ class TDMPC:
 
     def planner(self, generator: torch.Generator) -> TDMPC:
         """A planning copy of this agent, for acting while it learns: a frozen copy of the
-        online model and `generator` for its draws. Only `plan` and `plan_single` may be
-        called on it; `update` on this agent never changes what it plans with."""
+        online model and `generator` for its draws. Only `plan` may be called on it;
+        `update` on this agent never changes what it plans with."""
         snap = copy.copy(self)
         snap.model = copy.deepcopy(self.model).requires_grad_(False)
         snap.generator = generator
