@@ -102,26 +102,23 @@ def act(channel: grpc.Channel) -> object:
     return learner_pb2_grpc.LearnerServiceStub(channel).Act(request, timeout=60)
 
 
-def start_reward(tmp_path: Path, **overrides) -> Running:
+def _reward_server(method: str, work: Callable, **overrides) -> Running:
+    """`tadpole serve` in-process (mock scorers), seen through one of its services."""
     from tadpole.server.service import RewardServer, ServeConfig
 
-    config = ServeConfig(**{"port": 0, "warmup": False, **overrides})
-    rs = RewardServer(config)
+    rs = RewardServer(ServeConfig(**{"port": 0, "warmup": False, **overrides}))
     rs.start()
     rs.wait_ready(60)
-    method = "/tadpole.v1.RewardService/Score"
-    return Running(f"127.0.0.1:{rs.port}", rs.server, method, score, rs.stop)
+    return Running(f"127.0.0.1:{rs.port}", rs.server, method, work, rs.stop)
+
+
+def start_reward(tmp_path: Path, **overrides) -> Running:
+    return _reward_server("/tadpole.v1.RewardService/Score", score, **overrides)
 
 
 def start_video(tmp_path: Path, **overrides) -> Running:
-    from tadpole.server.service import RewardServer, ServeConfig
-
-    config = ServeConfig(**{"port": 0, "warmup": False, "video_scorer": "mock", **overrides})
-    rs = RewardServer(config)
-    rs.start()
-    rs.wait_ready(60)
-    method = "/tadpole.v1.VideoRewardService/ScoreClip"
-    return Running(f"127.0.0.1:{rs.port}", rs.server, method, score_clip, rs.stop)
+    overrides = {"video_scorer": "mock", **overrides}
+    return _reward_server("/tadpole.v1.VideoRewardService/ScoreClip", score_clip, **overrides)
 
 
 def start_learner(tmp_path: Path, **overrides) -> Running:

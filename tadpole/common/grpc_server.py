@@ -35,7 +35,12 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from tadpole.common.auth import ALLOW_NO_TOKEN_ENV, TOKEN_ENV, TokenInterceptor, server_credentials
 from tadpole.common.status import Overloaded, abort
-from tadpole.common.transport import SafeParseInterceptor, Slots
+from tadpole.common.transport import (
+    HandlerInterceptor,
+    SafeParseInterceptor,
+    Slots,
+    handler_kind,
+)
 
 log = logging.getLogger("tadpole.grpc")
 
@@ -111,7 +116,7 @@ def can_bind(host: str, port: int) -> bool:
 # --- admission -------------------------------------------------------------------------------
 
 
-class PoolInterceptor(grpc.ServerInterceptor):
+class PoolInterceptor(HandlerInterceptor):
     """Every call holds a slot of its pool while it runs; past the bound: RESOURCE_EXHAUSTED."""
 
     def __init__(
@@ -131,19 +136,9 @@ class PoolInterceptor(grpc.ServerInterceptor):
                 self._on_refused(method, "RESOURCE_EXHAUSTED")
             abort(context, Overloaded(refused))
 
-    def intercept_service(
-        self,
-        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
-        handler_call_details: grpc.HandlerCallDetails,
-    ) -> grpc.RpcMethodHandler | None:
-        handler = continuation(handler_call_details)
-        if handler is None:
-            return None
-        method: str = handler_call_details.method
+    def wrap(self, handler: grpc.RpcMethodHandler, method: str) -> grpc.RpcMethodHandler:
         slots = self._slots[pool_of(method, self._quick)]
-        streaming_in = "stream" if handler.request_streaming else "unary"
-        streaming_out = "stream" if handler.response_streaming else "unary"
-        kind = f"{streaming_in}_{streaming_out}"
+        kind = handler_kind(handler)
         behaviour = getattr(handler, kind)
         take = self._take
 

@@ -89,7 +89,28 @@ def _checked_stream(requests: Iterator, context: grpc.ServicerContext) -> Iterat
         yield message
 
 
-class SafeParseInterceptor(grpc.ServerInterceptor):
+class HandlerInterceptor(grpc.ServerInterceptor):
+    """A server interceptor that rewrites each method's handler: subclasses give `wrap`."""
+
+    def wrap(self, handler: grpc.RpcMethodHandler, method: str) -> grpc.RpcMethodHandler:
+        raise NotImplementedError
+
+    def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler | None:
+        handler = continuation(handler_call_details)
+        return None if handler is None else self.wrap(handler, handler_call_details.method)
+
+
+def handler_kind(handler: grpc.RpcMethodHandler) -> str:
+    """The handler's behaviour attribute: "unary_unary", "unary_stream", ..."""
+    streaming_in = "stream" if handler.request_streaming else "unary"
+    return f"{streaming_in}_{'stream' if handler.response_streaming else 'unary'}"
+
+
+class SafeParseInterceptor(HandlerInterceptor):
     """Safe deserializers and bounded details on every method (see the module docstring).
 
     `sentinel_streams` names the stream methods ("/pkg.Service/Method") whose servicer
@@ -99,23 +120,15 @@ class SafeParseInterceptor(grpc.ServerInterceptor):
     def __init__(self, sentinel_streams: frozenset[str] = frozenset()):
         self._sentinel_streams = sentinel_streams
 
-    def intercept_service(
-        self,
-        continuation: Callable[[grpc.HandlerCallDetails], grpc.RpcMethodHandler | None],
-        handler_call_details: grpc.HandlerCallDetails,
-    ) -> grpc.RpcMethodHandler | None:
-        handler = continuation(handler_call_details)
-        if handler is None:
-            return None
-        method: str = handler_call_details.method
+    def wrap(self, handler: grpc.RpcMethodHandler, method: str) -> grpc.RpcMethodHandler:
         passes_sentinel = method in self._sentinel_streams
         deserializer = handler.request_deserializer
         changes: dict[str, Any] = {}
         if deserializer is not None:
             changes["request_deserializer"] = safe_deserializer(deserializer)
+        kind = handler_kind(handler)
+        behaviour = getattr(handler, kind)
         if handler.request_streaming:
-            kind = "stream_stream" if handler.response_streaming else "stream_unary"
-            behaviour = getattr(handler, kind)
 
             def streamed(requests: Iterator, context: grpc.ServicerContext) -> Any:
                 bounded = BoundedContext(context)
@@ -125,8 +138,6 @@ class SafeParseInterceptor(grpc.ServerInterceptor):
 
             changes[kind] = streamed
         else:
-            kind = "unary_stream" if handler.response_streaming else "unary_unary"
-            behaviour = getattr(handler, kind)
 
             def unary(request: Any, context: grpc.ServicerContext) -> Any:
                 if is_unparseable(request):
