@@ -142,7 +142,7 @@ def test_each_pointwise_normalization_equals_its_formula():
 
 
 def test_minmax_and_standardize_equal_their_formulas_on_running_statistics():
-    from tadpole.server.reward import RewardStats, minmax_rescale, standardize
+    from tadpole.common.normalization import RewardStats, minmax_rescale, standardize
 
     rng = np.random.default_rng(0)
     chunks = [rng.normal(3.0, 2.0, n) for n in (7, 1, 30, 12)]

@@ -66,7 +66,7 @@ from tadpole.learner.replay import ReplayBuffer
 from tadpole.learner.tdmpc import TDMPC, load_checkpoint, save_checkpoint
 from tadpole.learner.validate import EpisodeCheck
 from tadpole.protos import learner_pb2, learner_pb2_grpc
-from tadpole.server.reward import RewardStats
+from tadpole.common.normalization import RewardStats
 
 log = logging.getLogger(__name__)
 
