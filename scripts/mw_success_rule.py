@@ -16,7 +16,7 @@ import metaworld.policies as policies
 import numpy as np
 
 from tadpole.actor import envs
-from tadpole.learner.process import succeeded
+from tadpole.learner.evaluations import succeeded
 
 POLICIES = {
     "mw-door-open": policies.SawyerDoorOpenV3Policy,

@@ -38,7 +38,7 @@ def test_the_learner_builds_without_mujoco_diffusers_or_the_server(tmp_path):
         ["mujoco", "dm_control", "metaworld", "gymnasium", "diffusers", "tadpole.server"],
         f"""
         from tadpole.learner.config import LearnConfig
-        from tadpole.learner.process import Learner
+        from tadpole.learner.core import Learner
         learner = Learner(LearnConfig(task="humanoid-walk", run_dir={str(tmp_path)!r},
                                       preset="cpu-small", tensorboard=False))
         print(learner.obs_dim, learner.action_dim, learner.episode_steps)

@@ -189,7 +189,7 @@ def test_reward_norm_rescales_text_rewards_with_run_statistics_saved_with_checkp
     np.testing.assert_allclose(rewards, np.concatenate(stored), rtol=1e-5, atol=1e-5)
     stats = server.learner.reward_stats.state()
     server.stop()  # final checkpoint
-    from tadpole.learner.process import latest_checkpoint
+    from tadpole.learner.checkpoints import latest_checkpoint
 
     ckpt = latest_checkpoint(server.learner.run_dir)
     assert ckpt is not None
@@ -321,7 +321,7 @@ def test_a_dead_training_thread_turns_health_not_serving_and_the_learner_exits_1
 
 
 def _checkpointed_learner(run_dir, **overrides):
-    from tadpole.learner.process import Learner
+    from tadpole.learner.core import Learner
 
     values = {"task": TASK, "run_dir": str(run_dir), "port": 0, "set": SMALL,
               "preset": "cpu-small", "tensorboard": False, "fsync": False,
@@ -336,7 +336,7 @@ class _Crash(BaseException):
 def test_a_kill_at_any_point_of_a_checkpoint_resumes_from_a_whole_one(tmp_path, monkeypatch):
     import shutil
 
-    from tadpole.learner import process
+    from tadpole.learner.checkpoints import latest_checkpoint
 
     run_dir = tmp_path / "run"
     lr = _checkpointed_learner(run_dir)
@@ -381,7 +381,7 @@ def test_a_kill_at_any_point_of_a_checkpoint_resumes_from_a_whole_one(tmp_path, 
         for p in run_dir.glob("checkpoint-*"):
             if json.loads((p / "learner.json").read_text())["updates"] == 3:
                 shutil.rmtree(p)
-        assert process.latest_checkpoint(run_dir) is not None
+        assert latest_checkpoint(run_dir) is not None
     else:
         raise AssertionError("the checkpoint never completed")
     assert outcomes == {2, 3} and k > 5  # both sides of the switch were hit

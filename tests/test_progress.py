@@ -11,7 +11,7 @@ import pytest
 
 from tadpole.job.plan import RunConfig, actor_episode_steps
 from tadpole.job.progress import learner_doing
-from tadpole.learner import process
+from tadpole.learner import metrics
 from tadpole.learner.process import LearnConfig, LearnerServer
 from tadpole.protos import learner_pb2, learner_pb2_grpc
 
@@ -32,8 +32,8 @@ def test_two_episodes_arriving_together_do_not_make_a_huge_rate(monkeypatch):
     """metrics.csv once read 13931 steps/s for a ~1.5 steps/s run: two episodes a few ms apart
     were divided by those few ms."""
     clock = Clock()
-    monkeypatch.setattr(process.time, "monotonic", clock)
-    rate = process._Rate(window_s=60.0)
+    monkeypatch.setattr(metrics.time, "monotonic", clock)
+    rate = metrics._Rate(window_s=60.0)
     clock.now += 170.0
     rate.add(125)
     clock.now += 0.004
@@ -45,8 +45,8 @@ def test_two_episodes_arriving_together_do_not_make_a_huge_rate(monkeypatch):
 
 def test_a_young_learner_divides_by_its_age_not_the_whole_window(monkeypatch):
     clock = Clock()
-    monkeypatch.setattr(process.time, "monotonic", clock)
-    rate = process._Rate(window_s=60.0)
+    monkeypatch.setattr(metrics.time, "monotonic", clock)
+    rate = metrics._Rate(window_s=60.0)
     for _ in range(20):  # 1.5 steps/s, one step at a time as the actors take them
         clock.now += 1 / 1.5
         rate.add(1)

@@ -138,7 +138,7 @@ class _FailingPlanner:
 
 def _act_server(learner):
     from tadpole.learner.config import LearnConfig
-    from tadpole.learner.process import LearnerServicer
+    from tadpole.learner.servicer import LearnerServicer
 
     servicer = LearnerServicer(learner, LearnConfig())  # type: ignore[arg-type]
     server = grpc.server(futures.ThreadPoolExecutor(4))
