@@ -113,6 +113,14 @@ class ActorConfig:
     video_fps: int | None = field(
         default=None, metadata={"help": "frames/s of evaluation videos (unset: the task's)"}
     )
+    explain_videos: bool = field(
+        default=False,
+        metadata={
+            "help": "also write EVAL_DIR/explained/ videos: each eval frame with its `tadpole "
+            "explain` strip beside it, at the episode's noise level t (one Explain request "
+            "per frame to the reward server)"
+        },
+    )
     max_backlog: int = field(
         default=8,
         metadata={
@@ -227,6 +235,10 @@ class ActorConfig:
         window, stride = self.video_windowing()
         if self.video and stride > window:
             raise ValueError(f"video_stride ({stride}) must be at most video_window ({window})")
+        if self.explain_videos and (self.video or not self.eval_dir):
+            raise ValueError(
+                "explain_videos needs eval videos of image rewards: an eval_dir and no --video"
+            )
         if self.noise_level not in ("episode", "frame"):
             raise ValueError(f"noise_level must be 'episode' or 'frame', got {self.noise_level!r}")
         if self.noise_range is not None and not 0 <= self.noise_range[0] < self.noise_range[1]:

@@ -52,6 +52,7 @@ from tadpole.actor.links import (
     LearnerLink,
     Policy,
     RandomPolicy,
+    Retrier,
     RewardScorer,
     Stopped,
     VideoEpisode,
@@ -61,6 +62,7 @@ from tadpole.actor.links import (
     wait_future,
 )
 from tadpole.actor.sinks import ActorStats, EpisodeFile, Outbox, read_episodes
+from tadpole.actor.video import FrameExplainer, episode_noise_level
 from tadpole.common.auth import TOKEN_ENV
 from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
@@ -162,6 +164,7 @@ class Actor:
         self.link: LearnerLink | None = None  # while running, unless --learner none
         self._sink: Outbox | EpisodeFile | None = None
         self._flushed = False
+        self._explainer: FrameExplainer | None = None  # --explain-videos, while running
 
     # --- setup ---
 
@@ -228,6 +231,14 @@ class Actor:
                 scorer = RewardScorer(c, self._rng, client, close=close)
                 rewards = f"{self.views} view(s)"
             self.scorer = scorer
+            if c.explain_videos:
+                retrier = Retrier(f"reward server {c.reward_server}", c, self._rng)
+                try:
+                    self._explainer = FrameExplainer(
+                        client, retrier, self.prompt, c.reward_timeout_s, stop
+                    )
+                except ValueError as e:
+                    raise ActorError(str(e)) from None
             say(
                 f"{c.actor_id}: {c.num_envs} x {c.env}, prompt {self.prompt!r}, "
                 f"{self.episode_steps} steps per episode, {rewards}, sky {self.envs[0].sky}, "
@@ -509,6 +520,8 @@ class Actor:
             else:
                 self.stats.last_eval_video = str(path)
                 where = f"; video {path}"
+            if self._explainer is not None:
+                where += self._explained_video(episodes[0].episode, frames, name, fps)
         first, last = episodes[0].episode, episodes[-1].episode
         which = f"episode {first}" if first == last else f"episodes {first}-{last}"
         spread = f" (min {min(gt):.2f}, max {max(gt):.2f})" if len(gt) > 1 else ""
@@ -516,6 +529,31 @@ class Actor:
             f"eval {which}: gt return {np.mean(gt):.2f}{spread}, success "
             f"{success}/{len(episodes)}, text return {text:.2f}{where}"
         )
+
+    def _explained_video(self, episode: int, frames: list[np.ndarray], name: str, fps: int) -> str:
+        """--explain-videos: writes `<eval_dir>/explained/<name>`, env 0's eval frames each with
+        its strip at the episode's t (the reset frame takes step -1's seed), beside the plain
+        video (what was scored, and what `tadpole prompts` reads); "; explained PATH" or ""."""
+        from tadpole.actor.video import write_mp4
+
+        c, explain = self.config, self._explainer
+        assert explain is not None and c.eval_dir
+        t_seed = timestep_seed(c.seed, c.actor_id, episode)
+        level = episode_noise_level(t_seed, self.envs[0].noise_range)
+        try:
+            shown = [
+                explain(frame, frame_seed(c.seed, c.actor_id, episode, k - 1), level)
+                for k, frame in enumerate(frames)
+            ]  # (H', W + 5R, 3) each
+            path = write_mp4(Path(c.eval_dir) / "explained" / name, np.stack(shown), fps)
+        except ActorError as e:
+            say(f"no explained eval videos from now on: {e}", err=True)
+            self._explainer = None
+            return ""
+        except (OSError, RuntimeError, subprocess.TimeoutExpired) as e:
+            say(f"could not write the explained eval video {name}: {e}", err=True)
+            return ""
+        return f"; explained {path}"
 
     # --- progress and shutdown ---
 

@@ -9,14 +9,20 @@ error). Without it Python spawns with vfork, and no fork handler runs.
 
 H.264 in yuv420p wants even sides, so odd frames are padded by one edge row or column rather
 than resized: the video shows exactly the pixels the reward server scored.
+
+`--explain-videos`: `FrameExplainer` asks the reward server (its Explain RPC, one request per
+frame) why each frame scored as it did, and `beside` puts `tadpole explain`'s strip to the
+right of the frame (written as a second video: the plain one stays what was scored).
 """
 
 from __future__ import annotations
 
 import os
 import subprocess
+import threading
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -81,3 +87,52 @@ def write_mp4(path: str | Path, frames: Sequence[np.ndarray] | np.ndarray, fps: 
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def beside(frame: np.ndarray, strip: np.ndarray) -> np.ndarray:
+    """(max(H, h), W + w, 3) uint8: the (H, W, 3) frame, its (h, w, 3) strip to its right, on
+    white."""
+    height = max(frame.shape[0], strip.shape[0])
+    out = np.full((height, frame.shape[1] + strip.shape[1], 3), 255, np.uint8)
+    out[: frame.shape[0], : frame.shape[1]] = frame
+    out[: strip.shape[0], frame.shape[1] :] = strip
+    return out
+
+
+def episode_noise_level(timestep_seed: int, noise_range: tuple[int, int]) -> int:
+    """The noise level t an episode's frames were scored at (its timestep seed's draw)."""
+    from tadpole.server.scorer import draw_timesteps
+
+    return int(draw_timesteps(timestep_seed, noise_range, 1)[0])
+
+
+class FrameExplainer:
+    """Each evaluation frame with its explanation strip beside it, from the reward server's
+    Explain RPC on the client the actor scores with (its token and TLS), retried by the
+    actor's `Retrier`."""
+
+    def __init__(
+        self, client: Any, retrier: Any, prompt: str, timeout_s: float, stop: threading.Event
+    ) -> None:
+        if not hasattr(client, "stub"):
+            raise ValueError("--explain-videos needs the reward server's client (Explain RPC)")
+        self._client, self._retrier, self._stop = client, retrier, stop
+        self._prompt, self._timeout_s = prompt, timeout_s
+
+    def __call__(self, frame: np.ndarray, seed: int, level: int) -> np.ndarray:
+        """One (H, W, 3) frame, explained at noise level `level` with `seed`, and its strip."""
+        from tadpole.explain import explain_request, strip
+        from tadpole.server.explain import decode_explanation
+
+        request = explain_request(frame, self._prompt, [level], seed)
+        response = self._retrier.call(
+            "explain",
+            lambda: self._client.stub.Explain(
+                request, timeout=self._timeout_s, metadata=self._client.metadata
+            ),
+            self._stop,
+        )
+        cell = response.explanations[0]
+        arrays = decode_explanation(cell, response.resolution)
+        label = {"t": cell.noise_level, "synthetic": response.synthetic}
+        return beside(frame, np.asarray(strip(frame, arrays, label).convert("RGB")))

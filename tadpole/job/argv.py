@@ -93,6 +93,8 @@ class JobArgv:
                 argv += ["--video-window", str(c.video_window)]
         if c.noise_level != "episode":
             argv += ["--noise-level", c.noise_level]
+        if c.explain_videos:
+            argv += ["--explain-videos"]
         if c.sky:
             argv += ["--sky", str(Path(c.sky).resolve())]
         if c.noise_range:

@@ -96,6 +96,14 @@ class RunConfig:
         default=None,
         metadata={"help": "with --video: frames per window n (unset: the task's, else 4)"},
     )
+    explain_videos: bool = field(
+        default=False,
+        metadata={
+            "help": "also write videos/explained/: each evaluation frame with its `tadpole "
+            "explain` strip beside it, at the episode's noise level (one Explain request per "
+            "frame)"
+        },
+    )
     noise_level: Literal["episode", "frame"] = field(
         default="episode",
         metadata={
@@ -314,6 +322,9 @@ def check_config(config: RunConfig) -> None:
         toy = packaged(config.model) in (None, str(TOY_MODEL)) and cartpole
         if not toy or config.scorer == "mock":
             raise ValueError("--variant contrastive needs --negative-prompt (what to avoid)")
+    if config.explain_videos and (config.video or config.scorer == "clip"):
+        why = "--video" if config.video else "--scorer clip"
+        raise ValueError(f"--explain-videos explains diffusion image rewards: not with {why}")
     if config.model is not None and config.scorer == "clip":
         from tadpole.server.clip import resolve_clip_dir
 
