@@ -40,6 +40,7 @@ def eval_videos(address: str, out: Path, *flags: str) -> dict[str, np.ndarray]:
     return {str(v.relative_to(out)): iio.imread(v) for v in videos}
 
 
+@pytest.mark.slow  # two real actor processes: about 30 s
 def test_eval_videos_carry_the_explanation_strip_only_when_asked(serve, tmp_path, monkeypatch):
     monkeypatch.setenv("IMAGEIO_FFMPEG_NO_PREVENT_SIGINT", "1")
     server = serve(scorer="mock")
