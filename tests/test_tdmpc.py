@@ -395,41 +395,51 @@ def test_mppi_beats_random_samples_on_a_known_model():
     assert bool((reward(explore) > random_mean).all())
 
 
+PLAN_SEEDS = 20  # seeded inputs per mode: before row-invariant heads, ~1 in 4 broke the bits
+
+
 @pytest.mark.parametrize("eval_mode", [True, False])
 def test_batched_plan_equals_per_row_plans_and_the_official_loop(eval_mode):
+    # Bit for bit on CPU, for every input: 20 seeded draws of states, previous plans and
+    # which rows have one (and batch sizes 1 to 7), so the test neither passes nor fails by
+    # luck. Rows of a batch sit at unaligned addresses and at other offsets of the batched
+    # kernels than alone (MKL GEMMs and ELU round by both): this catches either regressing.
     agent = _agent()
-    n = 5
-    obs = torch.randn(n, OBS)
-    prev = torch.randn(n, 4, ACT).clamp(-1, 1)  # a plan of another horizon
-    has_prev = torch.tensor([True, False, True, True, False])
     step = 3000  # horizon 3 (TINY schedule) from a 4-step previous plan
-    gens = [torch.Generator().manual_seed(10 + i) for i in range(n)]
-    actions, mean = agent.plan(
-        obs, step=step, eval_mode=eval_mode, prev_mean=prev, has_prev=has_prev, generators=gens
-    )
-    assert actions.shape == (n, ACT) and mean.shape == (n, agent.cfg.planning_horizon(step), ACT)
-    assert bool((actions.abs() <= 1).all())
-    for i in range(n):
-        g = torch.Generator().manual_seed(10 + i)
-        a_i, m_i = agent.plan(
-            obs[i : i + 1],
-            step=step,
-            eval_mode=eval_mode,
-            prev_mean=prev[i : i + 1],
-            has_prev=has_prev[i : i + 1],
-            generators=[g],
+    inputs = torch.Generator().manual_seed(2024)
+    for trial in range(PLAN_SEEDS):
+        n = 5 if trial < 2 else 1 + trial % 7
+        obs = torch.randn(n, OBS, generator=inputs)
+        prev = torch.randn(n, 4, ACT, generator=inputs).clamp(-1, 1)  # a plan of another horizon
+        has_prev = torch.rand(n, generator=inputs) < 0.6
+        has_prev[0] = trial % 2 == 0  # both kinds of first row
+        seeds = [10 + 100 * trial + i for i in range(n)]
+        gens = [torch.Generator().manual_seed(sd) for sd in seeds]
+        actions, mean = agent.plan(
+            obs, step=step, eval_mode=eval_mode, prev_mean=prev, has_prev=has_prev, generators=gens
         )
-        assert torch.equal(a_i[0], actions[i]) and torch.equal(m_i[0], mean[i])
-        g = torch.Generator().manual_seed(10 + i)
-        a_s, m_s = plan_single(
-            agent,
-            obs[i],
-            step=step,
-            eval_mode=eval_mode,
-            prev_mean=prev[i] if has_prev[i] else None,
-            generator=g,
-        )
-        assert torch.equal(a_s, actions[i]) and torch.equal(m_s, mean[i])
+        horizon = agent.cfg.planning_horizon(step)
+        assert actions.shape == (n, ACT) and mean.shape == (n, horizon, ACT)
+        assert bool((actions.abs() <= 1).all())
+        for i in range(n):
+            a_i, m_i = agent.plan(
+                obs[i : i + 1],
+                step=step,
+                eval_mode=eval_mode,
+                prev_mean=prev[i : i + 1],
+                has_prev=has_prev[i : i + 1],
+                generators=[torch.Generator().manual_seed(seeds[i])],
+            )
+            assert torch.equal(a_i[0], actions[i]) and torch.equal(m_i[0], mean[i]), (trial, i)
+            a_s, m_s = plan_single(
+                agent,
+                obs[i],
+                step=step,
+                eval_mode=eval_mode,
+                prev_mean=prev[i] if has_prev[i] else None,
+                generator=torch.Generator().manual_seed(seeds[i]),
+            )
+            assert torch.equal(a_s, actions[i]) and torch.equal(m_s, mean[i]), (trial, i)
 
 
 def test_eval_action_is_an_elite_drawn_by_score_without_noise_as_official():

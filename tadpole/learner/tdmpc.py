@@ -15,10 +15,12 @@ agent's generator for the whole batch (the default: batched results are then sta
 equivalent to per-row planning, not the same numbers), or from one generator per row
 (`generators=`): then row i draws exactly what it would draw alone, and on CPU its action and
 plan are bit-identical to planning it alone, and to the official one-state loop (the tests'
-`plan_single` oracle) with that generator: `RowLinear` keeps each row's GEMMs the shape they
-have alone, and the other kernels here are row-invariant (the tests check all three agree bit
-for bit). On GPUs the planner runs plain batched GEMMs, which may round differently by batch
-size: expect agreement to float tolerance there, and equal distributions.
+`plan_single` oracle) with that generator: `RowSequential` runs each model head on each row
+as the fresh, aligned (M, in) tensor it is alone (CPU GEMMs round by size and operand address,
+ELU by position in its kernel), and the rest (tanh, exp, sums and topk over a row's own
+elites, elementwise updates) is row-invariant (the tests check all three agree bit for bit,
+over 20 seeded inputs per mode). On GPUs the heads run plain batched, which may round
+differently by batch size: expect agreement to float tolerance there, and equal distributions.
 
 Checkpoints are safetensors plus a JSON sidecar (`save_checkpoint`, `load_checkpoint`): every
 piece of state is a tensor, nothing is pickled.
@@ -46,38 +48,57 @@ CHECKPOINT_FORMAT = "tadpole.tdmpc.v1"
 # --- the TOLD model -------------------------------------------------------------------------
 
 
-class RowLinear(nn.Linear):
-    """nn.Linear whose (N, M, in) inputs on CPU give row n exactly what (M, in) alone gives.
+_ALIGN = 64  # bytes: what the CPU allocator gives every fresh tensor
 
-    A plain linear folds (N, M, in) into one (N*M, in) GEMM, and CPU GEMM kernels round
-    differently by size (measured here: one-output and small-M products drift by ulps). In
-    planning (no autograd, CPU) this runs one (M, in) GEMM per row instead, into one output
-    tensor: as fast as the folded GEMM at planning sizes, and the same kernel as the
-    one-state loop. Training (2-D inputs), autograd and GPUs take the plain path.
+
+def _fresh_like_alone(row: torch.Tensor) -> torch.Tensor:
+    """`row` as a contiguous tensor at a 64-byte aligned address, as a fresh tensor is: MKL's
+    small GEMMs round differently by the address of their operands (measured here: inputs
+    off a 16-byte boundary change results by ulps), and row n of a batch starts wherever
+    n * row size puts it."""
+    if row.is_contiguous() and row.data_ptr() % _ALIGN == 0:
+        return row
+    return row.clone(memory_format=torch.contiguous_format)
+
+
+class RowSequential(nn.Sequential):
+    """nn.Sequential whose (N, M, in) inputs on CPU give row n exactly what (M, in) alone gives.
+
+    A batched head folds (N, M, in) into (N*M, in) kernels, and CPU kernels are not row-
+    invariant: GEMMs round differently by size and by operand address, and ELU's vectorised
+    body and scalar tail round differently, so where a row falls in the batch (and in the
+    threads' chunks) changes its bits. In planning (no autograd, CPU) this runs the whole head
+    on each row as a fresh aligned (M, in) tensor, into one output tensor: the same kernels,
+    shapes and addresses as the one-state loop, and as fast as the folded head at planning
+    sizes (the GEMMs dominate). Training (2-D inputs), autograd and GPUs take the plain path.
     """
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         if x.dim() != 3 or x.device.type != "cpu" or torch.is_grad_enabled():
-            return F.linear(x, self.weight, self.bias)
-        out = x.new_empty((x.shape[0], x.shape[1], self.out_features))  # (N, M, out)
-        for row, row_out in zip(x, out, strict=True):
-            torch.addmm(self.bias, row, self.weight.t(), out=row_out)
+            return super().forward(x)
+        out: torch.Tensor | None = None
+        for n, row in enumerate(x):
+            y = super().forward(_fresh_like_alone(row))
+            if out is None:
+                out = y.new_empty((x.shape[0], *y.shape))
+            out[n] = y
+        assert out is not None
         return out
 
 
 def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     """Two ELU hidden layers (the official `mlp`)."""
-    return nn.Sequential(
-        RowLinear(in_dim, hidden), nn.ELU(), RowLinear(hidden, hidden), nn.ELU(),
-        RowLinear(hidden, out_dim),
+    return RowSequential(
+        nn.Linear(in_dim, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(),
+        nn.Linear(hidden, out_dim),
     )  # fmt: skip
 
 
 def _q(in_dim: int, hidden: int) -> nn.Sequential:
     """A Q-function with layer normalisation and tanh on its first layer (the official `q`)."""
-    return nn.Sequential(
-        RowLinear(in_dim, hidden), nn.LayerNorm(hidden), nn.Tanh(),
-        RowLinear(hidden, hidden), nn.ELU(), RowLinear(hidden, 1),
+    return RowSequential(
+        nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.Tanh(),
+        nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, 1),
     )  # fmt: skip
 
 
@@ -88,8 +109,8 @@ class TOLD(nn.Module):
         super().__init__()
         self.cfg = cfg
         za = cfg.latent_dim + action_dim
-        self.encoder = nn.Sequential(
-            RowLinear(obs_dim, cfg.enc_dim), nn.ELU(), RowLinear(cfg.enc_dim, cfg.latent_dim)
+        self.encoder = RowSequential(
+            nn.Linear(obs_dim, cfg.enc_dim), nn.ELU(), nn.Linear(cfg.enc_dim, cfg.latent_dim)
         )
         self.dynamics = _mlp(za, cfg.mlp_dim, cfg.latent_dim)
         self.reward_head = _mlp(za, cfg.mlp_dim, 1)
