@@ -248,7 +248,9 @@ def test_every_window_of_a_video_episode_shares_one_t_and_episodes_differ(path) 
     from concurrent import futures
 
     from tadpole.common.seeds import session_timestep_seed, video_seed
-    from tadpole.server.video_service import ServeConfig, VideoCore, add_video_service
+    from tadpole.common.serve_config import ServeConfig
+    from tadpole.server.video_core import VideoCore
+    from tadpole.server.video_service import add_video_service
     from tadpole.video_client import VideoSession, score_clip
 
     recorder = _VideoRecorder()

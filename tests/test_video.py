@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from tadpole.common.seeds import latent_seed, latent_seeds, session_timestep_seed, window_seed
+from tadpole.common.serve_config import ServeConfig
+from tadpole.common.status import SessionLimit
 from tadpole.protos import video_pb2, video_pb2_grpc
 from tadpole.server.reward import combine
 from tadpole.server.scorer import NOISE_RANGE_VIDEO
@@ -25,14 +27,9 @@ from tadpole.server.video import (
     score_clips,
     score_episode,
 )
-from tadpole.server.video_service import (
-    ServeConfig,
-    SessionLimit,
-    SessionParams,
-    SessionStore,
-    VideoCore,
-    add_video_service,
-)
+from tadpole.server.video_core import VideoCore
+from tadpole.server.video_service import add_video_service
+from tadpole.server.video_sessions import SessionParams, SessionStore
 from tadpole.server.windows import SlidingWindowReward
 from tadpole.video_client import VideoSession, score_clip
 

@@ -24,13 +24,10 @@ from functools import partial
 def _serve(scorer, n_max: int):
     """A real gRPC server on port 0 with only the video service; (server, address, core)."""
     from tadpole.common.grpc_server import GrpcServer
+    from tadpole.common.serve_config import ServeConfig
     from tadpole.common.transport import Slots
-    from tadpole.server.video_service import (
-        VIDEO_SERVICE_NAME,
-        ServeConfig,
-        VideoCore,
-        add_video_service,
-    )
+    from tadpole.server.video_core import VideoCore
+    from tadpole.server.video_service import VIDEO_SERVICE_NAME, add_video_service
 
     core = VideoCore(scorer, ServeConfig(video_max_window=n_max, max_delay_ms=1.0))
     built = GrpcServer(

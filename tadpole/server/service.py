@@ -31,13 +31,8 @@ from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.metrics import RequestMetrics
 from tadpole.server.requests import InvalidRequest, parse_score_request, reward_values
 from tadpole.server.scorer import FrameTerms, ScoreJob, Scorer
-from tadpole.server.video_service import (
-    SCORE_VIDEO_METHOD,
-    VIDEO_SERVICE_NAME,
-    VideoCore,
-    add_video_service,
-    build_video_scorer,
-)
+from tadpole.server.video_core import VideoCore, build_video_scorer
+from tadpole.server.video_service import SCORE_VIDEO_METHOD, VIDEO_SERVICE_NAME, add_video_service
 
 log = logging.getLogger("tadpole.server")
 
