@@ -24,6 +24,10 @@ differently by batch size: expect agreement to float tolerance there, and equal 
 
 Checkpoints are safetensors plus a JSON sidecar (`save_checkpoint`, `load_checkpoint`): every
 piece of state is a tensor, nothing is pickled.
+
+Why this file is long: it is one job, the TD-MPC agent (its TOLD model, MPPI planning and
+update) as the official code has it in one place; split, each part would need the others'
+shapes and conventions to be read.
 """
 
 from __future__ import annotations
