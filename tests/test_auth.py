@@ -396,7 +396,9 @@ def test_an_actor_reaches_a_tls_reward_server_and_a_tls_learner(serve, certs, fr
     import threading
 
     from tadpole.actor.config import ActorConfig
-    from tadpole.actor.links import ActorError, LearnerLink, reward_client
+    from tadpole.actor.learner_link import LearnerLink
+    from tadpole.actor.links import ActorError
+    from tadpole.actor.reward_link import reward_client
     from tadpole.learner.process import LearnConfig, LearnerServer
 
     tls = {"tls_cert": certs["server"], "tls_key": certs["server_key"], "token": TOKEN}

@@ -54,7 +54,8 @@ def test_common_is_torch_free_and_gym_does_not_import_the_client():
         """
         import tadpole.common.batcher, tadpole.common.channels, tadpole.common.episodes
         import tadpole.common.scoring, tadpole.common.tasks, tadpole.common.wire
-        import tadpole.actor.links, tadpole.actor.sinks
+        import tadpole.actor.learner_link, tadpole.actor.links, tadpole.actor.reward_link
+        import tadpole.actor.sinks
         import tadpole.gym
         """,
     )

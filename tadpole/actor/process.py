@@ -21,6 +21,11 @@ appended to `--output` (the learner log's records, `read_episodes` reads it back
 
     python -m tadpole.actor.process --env cartpole-swingup --render-size 64 \
         --render-quality fast --reward-server 127.0.0.1:50051 --learner none --max-steps 50
+
+Why this file is long: it is one job, the actor's lockstep round, and `Actor` is most of it:
+act, step, render, score (image or video), retry with the same seeds and ship, over one
+round's shared state; its links (`links`, `reward_link`, `learner_link`), sinks and config are
+their own modules already.
 """
 
 from __future__ import annotations
@@ -44,23 +49,9 @@ from typing import Any
 import numpy as np
 
 from tadpole.actor.config import ActorConfig
-from tadpole.actor.links import (
-    POLL_S,
-    Actions,
-    ActorError,
-    Backoff,
-    LearnerLink,
-    Policy,
-    RandomPolicy,
-    Retrier,
-    RewardScorer,
-    Stopped,
-    VideoEpisode,
-    VideoLink,
-    reward_client,
-    say,
-    wait_future,
-)
+from tadpole.actor.learner_link import Actions, LearnerLink, Policy, RandomPolicy
+from tadpole.actor.links import POLL_S, ActorError, Backoff, Retrier, Stopped, say, wait_future
+from tadpole.actor.reward_link import RewardScorer, VideoEpisode, VideoLink, reward_client
 from tadpole.actor.sinks import ActorStats, EpisodeFile, Outbox, read_episodes
 from tadpole.actor.video import FrameExplainer, episode_noise_level
 from tadpole.common.auth import TOKEN_ENV

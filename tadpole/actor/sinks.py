@@ -12,7 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-from tadpole.actor.links import POLL_S, ActorError, LearnerLink, Stopped
+from tadpole.actor.learner_link import LearnerLink
+from tadpole.actor.links import POLL_S, ActorError, Stopped
 from tadpole.common.episodes import Episode, encode_episode, encode_record, read_episodes
 
 __all__ = ["ActorStats", "EpisodeFile", "Outbox", "read_episodes"]
