@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from tadpole.server.diffusion import DiffusionScorer, frames_to_pixels
+from tadpole.server.diffusion import DiffusionScorer
 from tadpole.server.mock import MockScorer
+from tadpole.server.model_parts import frames_to_pixels
 from tadpole.server.models import ModelNotFoundError
 from tadpole.server.scorer import ScoreJob, draw_frame_noise
 

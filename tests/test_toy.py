@@ -114,7 +114,7 @@ def test_scripted_policies_have_their_stated_order_of_merit():
 
 
 def test_pixel_unshuffle_latents_are_exact_and_round_trip(tmp_path):
-    from tadpole.server.diffusion import PixelUnshuffleLatents
+    from tadpole.server.model_parts import PixelUnshuffleLatents
 
     latents = PixelUnshuffleLatents(factor=4, sample_size=64, scaling_factor=2.0)
     latents.background.normal_()

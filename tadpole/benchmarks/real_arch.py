@@ -34,7 +34,8 @@ def _random_sd21(dtype_name: str, batch_invariant: bool, device: str = "cpu"):
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
 
-    from tadpole.server.diffusion import ClipTextEncoder, DiffusionScorer
+    from tadpole.server.diffusion import DiffusionScorer
+    from tadpole.server.model_parts import ClipTextEncoder
     from tadpole.server.tiny import _byte_level_vocab
 
     dtype = getattr(torch, dtype_name)

@@ -153,7 +153,7 @@ def hf_cache_dir() -> str:
 
 MODEL_FILES = ("model_index.json", "tadpole.json")
 """A model folder has one of these at its top: a diffusers pipeline's index, or the spec of a
-model the project made (the toy model; `tadpole.server.diffusion.MODEL_SPEC_FILE`)."""
+model the project made (the toy model; `tadpole.server.model_parts.MODEL_SPEC_FILE`)."""
 
 
 def _missing(folder: Path, required: tuple[str, ...] | None) -> list[str]:

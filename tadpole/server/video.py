@@ -38,8 +38,9 @@ from tadpole.common.defaults import MOTION_ADAPTER as MOTION_ADAPTER
 from tadpole.common.defaults import UNCOND_PROMPT_VIDEO as UNCOND_PROMPT_VIDEO
 from tadpole.common.defaults import VIDEO_BASE_MODEL as VIDEO_BASE_MODEL
 from tadpole.common.seeds import latent_seeds, window_seed, window_timestep_seed
-from tadpole.server.diffusion import ClipTextEncoder, FrozenDiffusion
+from tadpole.server.diffusion import FrozenDiffusion
 from tadpole.server.mock import MockVideoScorer as MockVideoScorer
+from tadpole.server.model_parts import ClipTextEncoder
 from tadpole.server.models import (
     DType,
     load_part,

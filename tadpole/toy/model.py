@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tadpole.server.diffusion import (
+from tadpole.server.model_parts import (
     MODEL_SPEC_FILE,
     ModelSpec,
     PixelUnshuffleLatents,

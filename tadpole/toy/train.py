@@ -129,7 +129,7 @@ def train(config: TrainToyConfig, *, progress: bool = True) -> Path:
     from diffusers.utils import logging as diffusers_logging
     from tqdm import tqdm
 
-    from tadpole.server.diffusion import SentenceTextEncoder, frames_to_pixels
+    from tadpole.server.model_parts import SentenceTextEncoder, frames_to_pixels
     from tadpole.toy import model as toy_model
     from tadpole.toy.data import StateRenderer, render_poses, render_random
 
