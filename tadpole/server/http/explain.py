@@ -24,7 +24,7 @@ from starlette.requests import ClientDisconnect
 from tadpole.common.status import NotReady
 from tadpole.protos import reward_pb2
 from tadpole.server.http.codec import JSON, Reject, media_type, rejected
-from tadpole.server.http.guard import BodyBudget, HttpAdmission, read_body
+from tadpole.server.http.guard import BodyBudget, HttpAdmission, await_result, read_body
 from tadpole.server.http.schemas import ERRORS
 from tadpole.server.metrics import Metrics
 
@@ -83,8 +83,6 @@ def explain_route(
         ] = None,
     ) -> Response:
         """Per frame and noise level: noised frame, cond and uncond predictions, difference."""
-        from tadpole.server.http.routes import _result  # the score route's own wait
-
         started = time.perf_counter()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         status, frames = 500, 0
@@ -111,7 +109,7 @@ def explain_route(
             except Exception as e:  # InvalidRequest, Unsupported, QueueFull, BatcherClosed
                 raise rejected(e) from None
             remaining = None if deadline is None else deadline - time.monotonic()
-            terms = await _result(request, future, remaining)  # type: ignore[arg-type]
+            terms = await await_result(request, future, remaining)  # type: ignore[arg-type]
             answer = explain_response(c, plan, terms)  # type: ignore[arg-type]
             content = json_format.MessageToJson(
                 answer, preserving_proto_field_name=True, indent=None

@@ -29,10 +29,12 @@ import json
 import logging
 import time
 from collections.abc import Callable
+from concurrent import futures
 from typing import Any
 
 from starlette.requests import Request
 
+from tadpole.common.batcher import DeadlineExpired
 from tadpole.common.status import Overloaded
 from tadpole.common.transport import Admission, Slots
 from tadpole.server.http.codec import Reject, rejected
@@ -381,3 +383,35 @@ def guarded_protocol(
             self.transport.close()
 
     return GuardedH11Protocol
+
+
+async def _until_disconnected(request: Request) -> None:
+    """Return when the client hangs up (the body has been read: only that message is left)."""
+    try:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+    except Exception:  # cannot watch this connection: never report a disconnect
+        await asyncio.Event().wait()
+
+
+async def await_result(request: Request, future: futures.Future[Any], timeout: float | None) -> Any:
+    """Await the batcher's future; dropping the work if the client leaves or time runs out."""
+    result = asyncio.wrap_future(future)
+    gone: asyncio.Future[Any] = asyncio.ensure_future(_until_disconnected(request))
+    try:
+        done, _ = await asyncio.wait(
+            {result, gone}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
+        )
+    finally:
+        gone.cancel()
+    if result not in done:
+        result.cancel()  # cancels `future` too, so the batcher skips it if not yet started
+        if gone in done:
+            raise rejected(futures.CancelledError())
+        raise rejected(DeadlineExpired())
+    if result.cancelled():
+        raise rejected(futures.CancelledError())
+    try:
+        return result.result()
+    except Exception as e:
+        raise rejected(e) from None

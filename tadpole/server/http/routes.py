@@ -9,7 +9,6 @@ requests in progress are the connection guard's (`guard`).
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import time
 from collections.abc import Callable
@@ -44,6 +43,7 @@ from tadpole.server.http.guard import (
     BodyBudget,
     HttpAdmission,
     Ticket,
+    await_result,
     read_body,
 )
 from tadpole.server.http.schemas import (
@@ -62,7 +62,6 @@ from tadpole.server.http.schemas import (
     state_limits,
 )
 from tadpole.server.metrics import Metrics
-from tadpole.server.scorer import FrameTerms
 
 if TYPE_CHECKING:
     from tadpole.server.service import ScoringCore
@@ -233,7 +232,7 @@ def _score_route(
                 future = c.submit(job, deadline, http_caller(request.headers, request.client))
             except Exception as e:  # QueueFull, BatcherClosed
                 raise rejected(e) from None
-            terms = await _result(request, future, remaining)
+            terms = await await_result(request, future, remaining)
             content = encode(terms, job, answer)
             frames, status = job.n, 200
             return Response(content, media_type=CONTENT_TYPE[answer])
@@ -246,40 +245,6 @@ def _score_route(
             if budget is not None:
                 budget.release()
             metrics.observe_request("http", str(status), time.perf_counter() - started, frames)
-
-
-async def _until_disconnected(request: Request) -> None:
-    """Return when the client hangs up (the body has been read: only that message is left)."""
-    try:
-        while (await request.receive())["type"] != "http.disconnect":
-            pass
-    except Exception:  # cannot watch this connection: never report a disconnect
-        await asyncio.Event().wait()
-
-
-async def _result(
-    request: Request, future: futures.Future[FrameTerms], timeout: float | None
-) -> FrameTerms:
-    """Await the batcher's future; dropping the work if the client leaves or time runs out."""
-    result = asyncio.wrap_future(future)
-    gone: asyncio.Future[Any] = asyncio.ensure_future(_until_disconnected(request))
-    try:
-        done, _ = await asyncio.wait(
-            {result, gone}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED
-        )
-    finally:
-        gone.cancel()
-    if result not in done:
-        result.cancel()  # cancels `future` too, so the batcher skips it if not yet started
-        if gone in done:
-            raise rejected(futures.CancelledError())
-        raise rejected(DeadlineExpired())
-    if result.cancelled():
-        raise rejected(futures.CancelledError())
-    try:
-        return result.result()
-    except Exception as e:
-        raise rejected(e) from None
 
 
 def _info_routes(
