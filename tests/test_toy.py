@@ -27,10 +27,11 @@ def renderer():
 
 @pytest.fixture(scope="module")
 def toy_scorer():
-    """The shipped toy model, through DiffusionScorer's normal (offline) loading path."""
+    """The shipped toy model, through DiffusionScorer's normal (offline) loading path (plain
+    kernels: these tests are about what the model knows; test_invariance covers the mode)."""
     from tadpole.server.diffusion import DiffusionScorer
 
-    return DiffusionScorer(str(SHIPPED), device="cpu")
+    return DiffusionScorer(str(SHIPPED), device="cpu", batch_invariant=False)
 
 
 # --- captions, metrics, frames, policies ----------------------------------------------------
