@@ -51,17 +51,13 @@ def _score(args: argparse.Namespace) -> int:
         return 2
     seeds = [args.seed + i for i in range(len(images))]
     if args.server:
-        import os
-
         import grpc
 
-        from tadpole.client import RewardClient
-        from tadpole.common.auth import TOKEN_ENV
+        from tadpole.client import client_from_flags
 
-        token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
         try:
-            client = RewardClient(
-                args.server, timeout_s=args.timeout, token=token, tls=args.tls_ca or False
+            client = client_from_flags(
+                args.server, token=args.token, tls_ca=args.tls_ca, timeout_s=args.timeout
             )
         except ValueError as e:
             print(f"tadpole score: {e}", file=sys.stderr)

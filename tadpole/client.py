@@ -25,6 +25,7 @@ without gymnasium; `tadpole.gym` imports only `tadpole.common`, never this modul
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 import uuid
 from collections.abc import Sequence
@@ -460,3 +461,15 @@ def __getattr__(name: str) -> Any:
             raise require(e, f"tadpole.client.{name}", "gym") from None
         return getattr(module, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def client_from_flags(
+    server: str, *, token: str | None, tls_ca: str | None, timeout_s: float
+) -> RewardClient:
+    """The client the CLI commands build from `--server`, `--token` (else `TADPOLE_TOKEN`, read
+    here at the entry point), `--tls-ca` (a CA file; unset: plaintext) and `--timeout`."""
+    from tadpole.common.auth import TOKEN_ENV
+
+    if token is None:
+        token = os.environ.get(TOKEN_ENV) or None
+    return RewardClient(server, timeout_s=timeout_s, token=token, tls=tls_ca or False)

@@ -12,7 +12,6 @@ scorer's strips are synthetic and say so.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -163,13 +162,11 @@ def _explainer(args: argparse.Namespace) -> tuple[Any, Any]:
     if args.server:
         import grpc
 
-        from tadpole.client import RewardClient
-        from tadpole.common.auth import TOKEN_ENV
+        from tadpole.client import client_from_flags
 
-        token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
         try:
-            client = RewardClient(
-                args.server, timeout_s=args.timeout, token=token, tls=args.tls_ca or False
+            client = client_from_flags(
+                args.server, token=args.token, tls_ca=args.tls_ca, timeout_s=args.timeout
             )
         except ValueError as e:
             return None, _fail(str(e))

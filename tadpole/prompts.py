@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import os
 import re
 import sys
 import time
@@ -436,12 +435,10 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(e))
     close: Callable[[], None] = lambda: None  # noqa: E731
     if args.server:
-        from tadpole.client import RewardClient
-        from tadpole.common.auth import TOKEN_ENV
+        from tadpole.client import client_from_flags
 
-        token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
-        client = RewardClient(
-            args.server, timeout_s=args.timeout, token=token, tls=args.tls_ca or False
+        client = client_from_flags(
+            args.server, token=args.token, tls_ca=args.tls_ca, timeout_s=args.timeout
         )
         score, close = client_score_fn(client), client.close
     else:
