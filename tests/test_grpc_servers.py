@@ -396,3 +396,82 @@ def test_sigterm_under_load_exits_0_within_grace_plus_2s(name, tmp_path):
     assert code == 0, out[-2000:]
     assert took <= GRACE_S + 2.0, f"{took:.2f} s"
     assert "Traceback" not in out
+
+
+# -- a signal caught by another thread still stops the process --------------------------------
+
+
+def _tgkill(pid: int, tid: int, sig: int) -> None:
+    """Send `sig` to one thread `tid` of process `pid` (Linux tgkill): the kernel's choice when
+    it hands a process-directed signal to a thread other than the main one, made on purpose."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.syscall(234, pid, tid, sig) != 0:  # SYS_tgkill on x86-64
+        raise OSError(ctypes.get_errno(), "tgkill")
+
+
+def test_a_signal_another_thread_caught_still_ends_wait_stopped():
+    """Python runs handlers in the main thread only; a signal delivered to another thread only
+    flags it. An untimed Event.wait() in the main thread never looks at the flag."""
+    from tadpole.common.signals import stop_on_signals, wait_stopped
+
+    stop = threading.Event()
+    restore = stop_on_signals(stop)
+    ready = threading.Event()
+
+    def other_thread() -> None:
+        ready.wait()
+        signal.pthread_kill(threading.get_ident(), signal.SIGTERM)
+
+    try:
+        thread = threading.Thread(target=other_thread)
+        thread.start()
+        ready.set()
+        assert wait_stopped(stop, 60), "the SIGTERM caught by another thread was never handled"
+        thread.join()
+    finally:
+        restore()
+
+
+@pytest.mark.skipif(sys.platform != "linux" or os.uname().machine != "x86_64", reason="tgkill")
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.slow) if n == "tadpole.v1.LearnerService" else n
+        for n in sorted(STARTERS)
+    ],
+)
+def test_sigterm_delivered_to_a_non_main_thread_still_exits_0(name, tmp_path):
+    """Before: `tadpole serve` waited in an untimed Event.wait(); when the kernel handed SIGTERM
+    to one of grpcio's threads, serve never stopped (CI killed it after 120 s; 1 run in about
+    12 under load here). Here the signal goes to a non-main thread on purpose, every time."""
+    port_file = tmp_path / "port"
+    proc = subprocess.Popen(
+        _argv(name, tmp_path, port_file),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=clean_env(),
+    )
+    try:
+        until = time.monotonic() + 300
+        while not port_file.exists():
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            assert time.monotonic() < until, "the server did not start"
+            time.sleep(0.05)
+        with grpc.insecure_channel(f"127.0.0.1:{int(port_file.read_text())}") as channel:
+            from tadpole.health import wait_serving
+
+            wait_serving(channel, name, 300)
+        others = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task") if int(t) != proc.pid]
+        assert others, "the server runs no thread besides its main one"
+        _tgkill(proc.pid, others[-1], signal.SIGTERM)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out = proc.stdout.read() if proc.stdout else ""
+    assert code == 0, out[-2000:]
+    assert "shutting down" in out and "Traceback" not in out

@@ -58,6 +58,7 @@ from tadpole.common.auth import TOKEN_ENV
 from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
 from tadpole.common.seeds import env_seed, frame_seed, reset_seed, timestep_seed, video_seed
+from tadpole.common.signals import stop_on_signals
 from tadpole.config import add_arguments, from_args
 from tadpole.protos import learner_pb2
 
@@ -642,17 +643,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     )
     stop = threading.Event()
 
-    def on_signal(signum: int, _frame: object) -> None:
-        say(
-            f"{signal.Signals(signum).name}: finishing (the round in flight is dropped); "
-            "signal again to quit at once"
-        )
-        stop.set()
-        for sig in (signal.SIGINT, signal.SIGTERM):  # a second signal ends the process
-            signal.signal(sig, signal.SIG_DFL)
+    def on_signal(sig: signal.Signals) -> None:
+        say(f"{sig.name}: finishing (the round in flight is dropped); signal again to quit at once")
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    stop_on_signals(stop, on_signal=on_signal, second_quits=True)
     return run(config, stop)
 
 

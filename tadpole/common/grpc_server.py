@@ -335,3 +335,16 @@ def exit_now(code: int) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+def write_port_file(path: str | None, port: int) -> None:
+    """The bound port for whoever started the process (the job, a test), written atomically:
+    a reader never sees a partial file. Written once the server listens, before anything
+    says so on stdout, so a reader that waits for that line finds the file."""
+    if not path:
+        return
+    from pathlib import Path
+
+    tmp = Path(f"{path}.tmp")
+    tmp.write_text(f"{port}\n")
+    tmp.replace(path)

@@ -28,12 +28,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
+from tadpole.common.signals import stop_on_signals, wait_stopped
 from tadpole.config import from_args
 from tadpole.job import report
 from tadpole.job.backend import Backend, Interrupted, LearnerWatch, RunFailed
@@ -64,7 +64,7 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
     for line in backend.describe():
         say(line)
     stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore_signals = stop_on_signals(stop)
     code, watch, progress = 0, None, None
     try:
         backend.start(stop)
@@ -77,7 +77,7 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
         progress = Progress(run_dir, total, watch.steps, views, cfg.progress)
         training = True
         while not watch.trained:
-            if stop.wait(1.0):
+            if wait_stopped(stop, 1.0):
                 raise Interrupted("interrupted")
             backend.poll()
             progress.update(watch.poll())
@@ -103,8 +103,7 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
         if watch is not None:
             watch.close()
         codes = backend.stop()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        restore_signals()
     bad = {name: c for name, c in codes.items() if c not in (0, None)}
     if bad and code == 0:
         print(f"tadpole run: processes exited uncleanly: {bad}", file=sys.stderr)

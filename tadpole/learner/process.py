@@ -33,14 +33,20 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
 from tadpole.common.auth import TOKEN_ENV, read_tls_files, validate_token
-from tadpole.common.grpc_server import GrpcServer, allow_open_from_env, check_bind, exit_now
+from tadpole.common.grpc_server import (
+    GrpcServer,
+    allow_open_from_env,
+    check_bind,
+    exit_now,
+    write_port_file,
+)
+from tadpole.common.signals import stop_on_signals, wait_stopped
 from tadpole.common.transport import Slots
 from tadpole.config import from_args
 from tadpole.learner.config import LearnConfig, build_parser
@@ -130,10 +136,7 @@ class LearnerServer:
 def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
     server = LearnerServer(config)
     port = server.start()
-    if config.port_file:
-        tmp = Path(f"{config.port_file}.tmp")
-        tmp.write_text(f"{port}\n")
-        tmp.replace(config.port_file)
+    write_port_file(config.port_file, port)
     lr = server.learner
     print(
         f"tadpole learn: {config.task} on {config.host}:{port} ({lr.obs_dim}-d states, "
@@ -143,11 +146,9 @@ def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
         flush=True,
     )
     stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     last = 0.0
-    while not stop.wait(1.0) and not server.failed.is_set():
+    while not wait_stopped(stop, 1.0) and not server.failed.is_set():
         if config.exit_when_trained and lr.trained:
             break
         if time.monotonic() - last > 10:

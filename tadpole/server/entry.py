@@ -13,11 +13,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import signal
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 from tadpole.common.auth import TOKEN_ENV, validate_token
@@ -27,8 +25,10 @@ from tadpole.common.grpc_server import (
     check_bind,
     exit_now,
     exit_watchdog,
+    write_port_file,
 )
 from tadpole.common.serve_config import ServeConfig
+from tadpole.common.signals import stop_on_signals, wait_stopped
 from tadpole.config import from_args
 
 SHUTDOWN_GRACE_S = 2.0
@@ -84,14 +84,6 @@ def check_policy(config: ServeConfig) -> None:
             resolve_model_dir(config.video_model, required=())
     except (ValueError, ModelNotFoundError) as e:
         raise Refused(str(e)) from None
-
-
-def stop_on_signals() -> threading.Event:
-    """An event set by Ctrl-C or SIGTERM (installed before anything loads)."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
 
 
 def start_metrics(config: ServeConfig, metrics: Any) -> Any:
@@ -226,12 +218,6 @@ def _metrics_line(config: ServeConfig, metrics_http: Any, http: Any) -> str:
     return "off (set --metrics-port, or --http-port for /metrics there)"
 
 
-def _write_port_file(path: str, port: int) -> None:
-    tmp = Path(f"{path}.tmp")  # written atomically: readers never see a partial file
-    tmp.write_text(f"{port}\n")
-    tmp.replace(path)
-
-
 def serve(args: argparse.Namespace) -> int:
     """`tadpole serve`: check, listen, load, serve until Ctrl-C or SIGTERM, stop in bound."""
     from tadpole.common.threads import configure_torch
@@ -249,7 +235,8 @@ def serve(args: argparse.Namespace) -> int:
             raise Refused(str(e)) from None
         config = settings(args)
         check_policy(config)
-        stop = stop_on_signals()
+        stop = threading.Event()  # Ctrl-C or SIGTERM, installed before anything loads
+        stop_on_signals(stop)
         metrics = Metrics()  # always: gRPC (image and video) and HTTP record into one registry
         try:
             server = RewardServer(config, metrics=metrics)
@@ -262,10 +249,9 @@ def serve(args: argparse.Namespace) -> int:
             port = server.start()
         except OSError as e:
             raise Refused(str(e)) from None
+        write_port_file(config.port_file, port)
         _banner(config, port, threads)
         say(f"Prometheus metrics {_metrics_line(config, listeners[0], http)}")
-        if config.port_file:
-            _write_port_file(config.port_file, port)
         try:
             core = wait_loaded(server, config, stop)
         except ModelNotFoundError as e:
@@ -274,7 +260,7 @@ def serve(args: argparse.Namespace) -> int:
             raise Refused(f"loading the scorer failed: {type(e).__name__}: {e}", 1) from None
         if core is not None:
             _serving(config, server, core)
-            stop.wait()
+            wait_stopped(stop)
     except Refused as e:
         print(f"tadpole serve: {e}", file=sys.stderr, flush=True)
         for listener in listeners:
