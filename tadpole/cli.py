@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
 
-from tadpole.config import ArgumentParser, add_arguments
-
-
-def _serve(args: argparse.Namespace) -> int:
-    from tadpole.server.entry import serve
-
-    return serve(args)
+from tadpole.config import ArgumentParser, parse
 
 
 class _BadImage(ValueError):
@@ -193,24 +188,29 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 DELEGATED = {
+    "serve": (
+        "tadpole.server.entry",
+        "tadpole.common.serve_config:ServeConfig",
+        "run the gRPC reward server",
+    ),
     "run": (
         "tadpole.job.run",
-        "tadpole.job.plan:build_parser",
+        "tadpole.job.plan:RunConfig",
         "run it all locally: reward server(s), learner and actors",
     ),
     "actor": (
         "tadpole.actor.process",
-        "tadpole.actor.process:build_parser",
+        "tadpole.actor.config:ActorConfig",
         "step environments, score their frames, ship episodes",
     ),
     "learn": (
         "tadpole.learner.process",
-        "tadpole.learner.config:build_parser",
+        "tadpole.learner.config:LearnConfig",
         "the TD-MPC learner serving LearnerService",
     ),
     "train-toy-model": (
         "tadpole.toy.train",
-        "tadpole.toy.config:build_train_parser",
+        "tadpole.toy.config:TrainToyConfig",
         "train the toy cartpole text-to-image model",
     ),
     "explain": (
@@ -225,12 +225,13 @@ DELEGATED = {
     ),
     "eval-reward": (
         "tadpole.toy.evaluate",
-        "tadpole.toy.config:build_eval_parser",
+        "tadpole.toy.config:EvalRewardConfig",
         "semantic report of a reward model on held-out frames",
     ),
 }
-"""Subcommands whose module parses its own flags: (module with `main(argv)`, its light parser
-`module:function` that imports no torch, diffusers, MuJoCo or gymnasium, summary)."""
+"""Subcommands whose module parses its own flags: (module with `main(argv)`, its flags as a
+light `module:name` that imports no torch, diffusers, MuJoCo or gymnasium: a config dataclass,
+or a tool command's `build_parser`; summary)."""
 
 
 def _missing_extra(command: str, e: ModuleNotFoundError) -> int:
@@ -244,6 +245,20 @@ def _missing_extra(command: str, e: ModuleNotFoundError) -> int:
         raise e
     print(line, file=sys.stderr)
     return 2
+
+
+def parse_flags(command: str, rest: list[str]) -> object:
+    """The parsed flags of `tadpole COMMAND REST` (a config, or a tool command's namespace),
+    importing nothing heavy; SystemExit on --help or a bad flag, as the command itself."""
+    if command not in DELEGATED:
+        return build_parser().parse_args([command, *rest])
+    flags_module, _, flags_name = DELEGATED[command][1].partition(":")
+    import importlib
+
+    flags = getattr(importlib.import_module(flags_module), flags_name)
+    if dataclasses.is_dataclass(flags):
+        return parse(flags, rest, prog=f"tadpole {command}")
+    return flags().parse_args(rest)
 
 
 def _command_index(argv: list[str]) -> int | None:
@@ -262,8 +277,6 @@ def _command_index(argv: list[str]) -> int | None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The `tadpole` parser; builds with the core install alone (no torch, MuJoCo, ...)."""
-    from tadpole.common.serve_config import ServeConfig
-
     parser = ArgumentParser(
         prog="tadpole",
         description="TADPoLe: dense RL rewards from frozen text-to-image and text-to-video "
@@ -271,10 +284,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--log-level", default="WARNING", help="Python logging level")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
-    p = sub.add_parser("serve", help="run the gRPC reward server", description=ServeConfig.__doc__)
-    add_arguments(p, ServeConfig)
-    p.set_defaults(fn=_serve)
 
     p = sub.add_parser("score", help="score image files against a prompt, one line each")
     p.add_argument("images", nargs="+", help="image files (PNG, JPEG, ...)")
@@ -401,17 +410,15 @@ def main(argv: list[str] | None = None) -> int:
         _logging(front.parse_args(argv[:at]).log_level)
         import importlib
 
-        module_name, parser_at, _ = DELEGATED[argv[at]]
+        module_name = DELEGATED[argv[at]][0]
         rest = argv[at + 1 :]
-        parser_module, _, parser_fn = parser_at.partition(":")
         # --help and bad flags are answered here, before the heavy module is imported
         # (each module reads its own environment, e.g. $TADPOLE_TOKEN, at its entry point)
-        getattr(importlib.import_module(parser_module), parser_fn)().parse_args(rest)
-        try:
-            module = importlib.import_module(module_name)
+        parse_flags(argv[at], rest)
+        try:  # a missing extra, at import or inside (serve imports torch as it starts)
+            return int(importlib.import_module(module_name).main(rest) or 0)
         except ModuleNotFoundError as e:
             return _missing_extra(argv[at], e)
-        return int(module.main(rest) or 0)
     args = build_parser().parse_args(argv)
     _logging(args.log_level)
     try:

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from tadpole.actor import rendering
+from tadpole.config import parse
 
 rendering.ensure_gl_backend()  # before anything imports mujoco
 
@@ -287,7 +288,8 @@ def test_config_refuses_bad_settings_and_builds_from_flags():
         ActorConfig(output="x.msgpack")
     with pytest.raises(ValueError, match="cameras must name"):
         ActorConfig(cameras=" , ")
-    args = process.build_parser().parse_args(
+    cfg = parse(
+        ActorConfig,
         [
             "--env",
             TASK,
@@ -300,9 +302,9 @@ def test_config_refuses_bad_settings_and_builds_from_flags():
             "none",
             "--max-steps",
             "9",
-        ]
+        ],
+        prog="tadpole actor",
     )
-    cfg = process.from_args(ActorConfig, args)
     assert (cfg.env, cfg.num_envs, cfg.eval_only, cfg.local, cfg.max_steps) == (
         TASK,
         3,

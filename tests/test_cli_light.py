@@ -70,7 +70,7 @@ def test_help_of_every_subcommand_needs_no_extra(argv):
 def test_a_bad_flag_is_refused_without_importing_the_heavy_module():
     out = light("learn", "--no-such-flag")
     assert out.returncode == 2
-    assert "unrecognized arguments: --no-such-flag" in out.stderr
+    assert "Unrecognized options: --no-such-flag" in out.stderr
     assert "Traceback" not in out.stderr
 
 
@@ -194,7 +194,7 @@ def in_pty(argv: list[str], columns: int = 0, cwd=None) -> tuple[int, str]:
         (["serve", "--help"], 0, "--batch-invariant"),
         (["run", "--help"], 0, "--steps"),
         (["bench", "--help"], 0, "batching"),
-        (["run", "--no-such-flag"], 2, "unrecognized arguments: --no-such-flag"),
+        (["run", "--no-such-flag"], 2, "Unrecognized options: --no-such-flag"),
     ],
 )
 def test_the_cli_in_a_zero_column_terminal(argv, code, expected):

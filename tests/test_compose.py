@@ -8,7 +8,6 @@ images themselves are built and run for real by scripts/compose_smoke.sh (CI run
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import subprocess
@@ -85,7 +84,7 @@ def test_settings_come_from_the_environment():
 
 def test_a_sky_image_reaches_the_actors_and_unset_keeps_the_procedural_sky(tmp_path):
     from tadpole.actor.config import ActorConfig
-    from tadpole.config import add_arguments, from_args
+    from tadpole.config import parse
 
     sky = tmp_path / "skybox.png"
     actor = resolved({"TADPOLE_SKY": str(sky)})["services"]["actor"]
@@ -94,9 +93,7 @@ def test_a_sky_image_reaches_the_actors_and_unset_keeps_the_procedural_sky(tmp_p
     assert mount["source"] == str(sky) and mount["read_only"]
     plain = resolved()["services"]["actor"]["command"]
     assert "--sky=" in plain  # empty: the procedural sky
-    parser = argparse.ArgumentParser(exit_on_error=False)
-    add_arguments(parser, ActorConfig)
-    assert not from_args(ActorConfig, parser.parse_args(plain)).sky
+    assert not parse(ActorConfig, plain, prog="tadpole actor").sky
 
 
 @pytest.mark.parametrize("files", [GPU_ONLY, CPU], ids=["gpu", "cpu"])
@@ -144,17 +141,15 @@ def test_the_cpu_override_is_a_bounded_job_without_gpus():
 def test_the_commands_are_accepted_by_our_own_parsers(files):
     """A flag renamed in the code but not in a compose file fails here, not on a GPU box."""
     from tadpole.actor.config import ActorConfig
-    from tadpole.cli import build_parser
-    from tadpole.config import add_arguments, from_args
+    from tadpole.cli import parse_flags
+    from tadpole.config import parse
     from tadpole.learner.config import LearnConfig
 
     services = resolved(files=files)["services"]
     serve = ["serve", "--host", "0.0.0.0", "--port", "50051", "--http-port", "8000"]
-    build_parser().parse_args(serve + services["reward"]["command"])
+    parse_flags(serve[0], serve[1:] + services["reward"]["command"])
     for name, cls in (("learner", LearnConfig), ("actor", ActorConfig)):
-        parser = argparse.ArgumentParser(exit_on_error=False)
-        add_arguments(parser, cls)
-        config = from_args(cls, parser.parse_args(services[name]["command"]))
+        config = parse(cls, services[name]["command"], prog=name)
         if name == "learner":
             config.tdmpc()  # the --set overrides name real TD-MPC fields
 

@@ -501,10 +501,9 @@ def test_meta_world_noise_range_is_the_papers_and_the_readmes_is_one_flag(tmp_pa
     """The paper's U(400, 500) by default (Meta-World "reuses the setup" of the image tasks);
     the authors' README command (noise_level_base=500) is `--noise-range 500 600`, passed on to
     every actor and sent with every request."""
-    import argparse
 
     from tadpole.actor.config import ActorConfig
-    from tadpole.config import add_arguments, from_args
+    from tadpole.config import parse
     from tadpole.job.argv import JobArgv
     from tadpole.job.plan import RunConfig, check_config, make_plan
 
@@ -516,9 +515,7 @@ def test_meta_world_noise_range_is_the_papers_and_the_readmes_is_one_flag(tmp_pa
     argv = JobArgv(make_plan(config, cuda=False), tmp_path).actor(0, "a:1", "b:2")
     at = argv.index("--noise-range")
     assert argv[at + 1 : at + 3] == ["500", "600"]
-    parser = argparse.ArgumentParser()
-    add_arguments(parser, ActorConfig)
-    actor = from_args(ActorConfig, parser.parse_args(argv[argv.index("--env") :]))
+    actor = parse(ActorConfig, argv[argv.index("--env") :], prog="tadpole actor")
     assert actor.noise_range == (500, 600)
     with pytest.raises(ValueError, match="noise_range"):
         check_config(RunConfig(task="mw-door-open", noise_range=(600, 500)))

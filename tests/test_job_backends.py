@@ -28,7 +28,7 @@ from tadpole.job import report
 from tadpole.job import run as job_run
 from tadpole.job.backend import Interrupted
 from tadpole.job.local import ChildFailed, LocalBackend
-from tadpole.job.plan import MAX_RESTARTS, RunConfig, given_options, make_plan, resume_plan
+from tadpole.job.plan import MAX_RESTARTS, RunConfig, make_plan, resume_plan
 from tadpole.job.progress import Progress, terminal_columns
 from tadpole.learner import budget
 
@@ -171,9 +171,9 @@ def saved_run(tmp_path: Path, **config) -> Path:
 
 def test_resume_merges_the_flags_given_and_they_win(tmp_path, capsys):
     run_dir = saved_run(tmp_path, steps=300, actors=2, set=["seed_steps=100"])
-    argv = ["--resume", str(run_dir), "--steps=500", "--actor", "3", "--set", "eval_episodes=4",
+    argv = ["--resume", str(run_dir), "--steps=500", "--actors", "3", "--set", "eval_episodes=4",
             "--no-progress", "--seed", "0"]  # fmt: skip
-    plan = resume_plan(run_dir, given_options(argv), cuda=False)
+    plan = resume_plan(run_dir, argv, cuda=False)
     c = plan.config
     assert (c["steps"], c["actors"], c["progress"]) == (500, 3, False)
     assert c["set"] == ["seed_steps=100", "eval_episodes=4"]  # the new items last: they win
@@ -184,6 +184,14 @@ def test_resume_merges_the_flags_given_and_they_win(tmp_path, capsys):
     assert "tadpole run: resume: --actors 3 from the command line" in out
     assert "tadpole run: resume: --progress off from the command line" in out
     assert "--seed" not in out
+
+
+@pytest.mark.parametrize("steps", [["--steps", "500"], ["--steps=500"], []])
+def test_resume_takes_steps_in_either_form_and_keeps_them_when_not_given(steps, tmp_path):
+    run_dir = saved_run(tmp_path, steps=300)
+    plan = resume_plan(run_dir, ["--resume", str(run_dir), *steps], cuda=False)
+    assert plan.config["steps"] == (500 if steps else 300)
+    assert plan.changed == (["steps"] if steps else [])
 
 
 @pytest.mark.parametrize(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -16,8 +17,9 @@ import numpy as np
 import pytest
 
 from tadpole.common.episodes import Episode, encode_episode
+from tadpole.config import apply_overrides
 from tadpole.learner.episode_log import EpisodeLog
-from tadpole.learner.process import LearnConfig, LearnerServer, apply_overrides
+from tadpole.learner.process import LearnConfig, LearnerServer
 from tadpole.protos import learner_pb2, learner_pb2_grpc
 
 TASK = "cartpole-swingup"  # 5-d states, 1-d actions
@@ -201,12 +203,24 @@ def test_reward_norm_rescales_text_rewards_with_run_statistics_saved_with_checkp
 def test_overrides_are_typed_and_checked():
     from tadpole.learner.config import PRESETS
 
-    cfg = apply_overrides(PRESETS["default"], ["seed_steps=10", "lr=3e-4"])
+    cfg = apply_overrides(PRESETS["default"], ["seed_steps=10", "lr=3e-4"], "TD-MPC")
     assert (cfg.seed_steps, cfg.lr) == (10, 3e-4)
     with pytest.raises(ValueError, match="KEY=VALUE"):
-        apply_overrides(cfg, ["nonsense=1"])
-    with pytest.raises(ValueError, match="is a int"):
-        apply_overrides(cfg, ["seed_steps=ten"])
+        apply_overrides(cfg, ["nonsense=1"], "TD-MPC")
+    with pytest.raises(ValueError, match="seed_steps is a int"):
+        apply_overrides(cfg, ["seed_steps=ten"], "TD-MPC")
+    tuples = [f.name for f in dataclasses.fields(cfg) if isinstance(getattr(cfg, f.name), tuple)]
+    bools = [f.name for f in dataclasses.fields(cfg) if isinstance(getattr(cfg, f.name), bool)]
+    if tuples:  # a tuple takes its values comma-separated, and only that many
+        field, value = tuples[0], getattr(cfg, tuples[0])
+        text = ",".join(str(v) for v in value)
+        assert getattr(apply_overrides(cfg, [f"{field}={text}"], "TD-MPC"), field) == value
+        with pytest.raises(ValueError, match=field):
+            apply_overrides(cfg, [f"{field}={text},{text}"], "TD-MPC")
+    if bools:
+        field = bools[0]
+        flipped = apply_overrides(cfg, [f"{field}={not getattr(cfg, field)}"], "TD-MPC")
+        assert getattr(flipped, field) is (not getattr(cfg, field))
 
 
 def test_a_sigkilled_learner_loses_no_acknowledged_episode(tmp_path):

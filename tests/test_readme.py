@@ -215,13 +215,10 @@ def _commands(text: str, program: str) -> list[list[str]]:
 
 def _parse(argv: list[str]) -> None:
     """Parse `tadpole ARGV` as the CLI does, without running it (SystemExit on a bad flag)."""
-    import importlib
+    from tadpole.cli import build_parser, parse_flags
 
-    from tadpole.cli import DELEGATED, build_parser
-
-    if argv and argv[0] in DELEGATED:
-        parser_module, _, parser_fn = DELEGATED[argv[0]][1].partition(":")
-        getattr(importlib.import_module(parser_module), parser_fn)().parse_args(argv[1:])
+    if argv and not argv[0].startswith("-"):
+        parse_flags(argv[0], argv[1:])
     else:
         build_parser().parse_args(argv)
 

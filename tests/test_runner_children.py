@@ -16,7 +16,7 @@ from tadpole.actor.config import ActorConfig
 from tadpole.common import lifeline
 from tadpole.common.threads import budget_for, env_for, parse_budget
 from tadpole.job.local import Child, LocalBackend
-from tadpole.job.plan import RunConfig, given_options, make_plan
+from tadpole.job.plan import RunConfig, make_plan
 
 
 def wait_exit(pid: int, timeout: float) -> bool:
@@ -107,12 +107,6 @@ def test_restarts_build_argv_from_the_config_same_port_new_actor_id(tmp_path):
     assert "train_steps=2000" in learner  # the run's length is the learner's train_steps
 
 
-def test_resume_honours_every_form_of_steps():
-    assert "steps" in given_options(["--resume", "r", "--steps", "5000"])
-    assert "steps" in given_options(["--resume", "r", "--steps=5000"])
-    assert "steps" not in given_options(["--resume", "r"])
-
-
 def test_the_preset_sets_steps_and_a_bad_set_is_refused_before_start(tmp_path):
     plan = make_plan(RunConfig(scorer="mock"), cuda=False)
     assert plan.config["steps"] == 2000 and plan.eval_episodes == 1  # cpu-small's
@@ -143,11 +137,10 @@ def test_thread_budgets_from_cores_and_roles(tmp_path):
 
 @pytest.mark.parametrize("level", ["episode", "frame"])
 def test_the_runs_noise_level_reaches_every_actor(tmp_path, level):
-    from tadpole.actor.process import build_parser
-    from tadpole.config import from_args
+    from tadpole.config import parse
 
     run = _run(tmp_path, noise_level=level)
     argv = run.argv.actor(0, "127.0.0.1:1", "127.0.0.1:2")
     module = argv.index("tadpole.actor.process")
-    actor = from_args(ActorConfig, build_parser().parse_args(argv[module + 1 :]))
+    actor = parse(ActorConfig, argv[module + 1 :], prog="tadpole actor")
     assert actor.noise_level == level

@@ -6,7 +6,6 @@ CPU float32 and a tiny config throughout, so the file runs in seconds.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 
@@ -15,7 +14,7 @@ import pytest
 import torch
 from torch import nn
 
-from tadpole.config import add_arguments, from_args
+from tadpole.config import parse
 from tadpole.learner.config import PRESETS, TDMPCConfig, linear_schedule, preset_for
 from tadpole.learner.replay import ReplayBuffer
 from tadpole.learner.tdmpc import (
@@ -167,9 +166,7 @@ def test_presets_match_the_papers_table():
 def test_every_field_documents_itself_and_becomes_a_flag():
     for f in dataclasses.fields(TDMPCConfig):
         assert f.metadata.get("help"), f.name
-    parser = argparse.ArgumentParser()
-    add_arguments(parser, TDMPCConfig)
-    cfg = from_args(TDMPCConfig, parser.parse_args(["--iterations", "12", "--lr", "3e-4"]))
+    cfg = parse(TDMPCConfig, ["--iterations", "12", "--lr", "3e-4"], prog="tdmpc")
     assert (cfg.iterations, cfg.lr, cfg.horizon) == (12, 3e-4, 5)
 
 

@@ -227,10 +227,15 @@ def test_training_is_reproducible_from_its_seed_and_loads_in_the_scorer(tmp_path
 def test_train_command_refuses_bad_settings(capsys):
     from tadpole.toy.train import main
 
-    assert main(["/tmp/never-written", "--minutes", "0"]) == 2
-    assert "needs an end" in capsys.readouterr().err
-    assert main(["/tmp/never-written", "--caption-dropout", "1.5"]) == 2
-    assert "caption_dropout" in capsys.readouterr().err
+    for argv, says in [
+        (["--minutes", "0"], "needs an end"),
+        (["--caption-dropout", "1.5"], "caption_dropout"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            main(["/tmp/never-written", *argv])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1 and says in err, err
+        assert err.startswith("tadpole train-toy-model: ")
 
 
 def test_eval_command_runs_on_a_small_sample(tmp_path, capsys):

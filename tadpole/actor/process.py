@@ -30,7 +30,6 @@ their own modules already.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import math
@@ -59,7 +58,7 @@ from tadpole.common.episodes import Episode
 from tadpole.common.scoring import FrameScorer
 from tadpole.common.seeds import env_seed, frame_seed, reset_seed, timestep_seed, video_seed
 from tadpole.common.signals import stop_on_signals
-from tadpole.config import add_arguments, from_args
+from tadpole.config import parse
 from tadpole.protos import learner_pb2
 
 __all__ = [
@@ -67,7 +66,7 @@ __all__ = [
     "ActorError",
     "Backoff",
     "Stopped",
-    "build_parser",
+    "run_from_config",
     "main",
     "read_episodes",
     "run",
@@ -621,20 +620,8 @@ def run(config: ActorConfig, stop: threading.Event | None = None) -> int:
     return actor.run(stop)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """`tadpole actor` flags, one per ActorConfig field."""
-    parser = argparse.ArgumentParser(prog="tadpole actor", description=ActorConfig.__doc__)
-    add_arguments(parser, ActorConfig)
-    return parser
-
-
-def run_from_args(args: argparse.Namespace) -> int:
-    """Builds the config from parsed flags and runs it; SIGINT/SIGTERM stop it cleanly."""
-    try:
-        config = from_args(ActorConfig, args)
-    except ValueError as e:
-        say(str(e), err=True)
-        return 2
+def run_from_config(config: ActorConfig) -> int:
+    """Runs the actor of the parsed flags; SIGINT/SIGTERM stop it cleanly."""
     token = os.environ.get(TOKEN_ENV) or None  # read once, here at the entry point
     config = dataclasses.replace(
         config,
@@ -655,7 +642,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    return run_from_args(build_parser().parse_args(argv))
+    argv = sys.argv[1:] if argv is None else argv
+    return run_from_config(parse(ActorConfig, argv, prog="tadpole actor"))
 
 
 if __name__ == "__main__":

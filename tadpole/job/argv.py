@@ -11,7 +11,12 @@ import sys
 from pathlib import Path
 
 from tadpole.common.threads import ThreadBudget, budget_for, parse_budget
-from tadpole.job.plan import Plan, RunConfig, actor_episode_steps, default_action_repeat
+from tadpole.job.plan import (
+    Plan,
+    actor_episode_steps,
+    default_action_repeat,
+    saved_config,
+)
 
 
 def _py(*args: str) -> list[str]:
@@ -23,7 +28,7 @@ class JobArgv:
 
     def __init__(self, plan: Plan, run_dir: Path):
         self.plan = plan
-        self.cfg = cfg = RunConfig(**plan.config)
+        self.cfg = cfg = saved_config(plan)
         self.run_dir = run_dir
         auto = budget_for(cfg.reward_replicas, cfg.actors * cfg.envs_per_actor)
         self.threads: ThreadBudget = (

@@ -7,15 +7,15 @@ line before anything starts; `resume_plan` merges run.json with the flags given 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 from tadpole.common.threads import budget_for, parse_budget
-from tadpole.config import ArgumentParser, add_arguments
+from tadpole.config import parse
 from tadpole.models import packaged
 
 TOY_MODEL = Path(__file__).resolve().parent.parent / "models" / "toy-cartpole"
@@ -439,25 +439,29 @@ FIXED = {
 """Flags that cannot change on resume, and why (start a new run to change them)."""
 
 
-def given_options(argv: list[str]) -> dict[str, Any]:
-    """The RunConfig fields given on the command line and their values, in any form argparse
-    takes (`--steps 5000`, `--steps=5000`, an unambiguous prefix)."""
-    unset = object()
-    names = [f.name for f in dataclasses.fields(RunConfig)]
-    # argparse fills in a default only where the namespace lacks the attribute
-    namespace = argparse.Namespace(**dict.fromkeys(names, unset))
-    parsed = vars(build_parser().parse_args(argv, namespace=namespace))
-    return {k: v for k, v in parsed.items() if v is not unset}
+def saved_config(plan: Plan) -> RunConfig:
+    """The RunConfig a plan saved (run.json holds tuples as lists)."""
+    hints = typing.get_type_hints(RunConfig)
+    values = {
+        k: tuple(v) if isinstance(v, list) and "tuple" in str(hints[k]) else v
+        for k, v in plan.config.items()
+    }
+    return RunConfig(**values)
 
 
-def resume_plan(run_dir: Path, given: dict[str, Any], cuda: bool | None = None) -> Plan:
-    """The run's saved plan, one incarnation on, with the flags given anew merged in (they
-    win). ValueError, one line, for a flag that cannot change or a bad value."""
+def resume_plan(run_dir: Path, argv: list[str], cuda: bool | None = None) -> Plan:
+    """The run's saved plan, one incarnation on, with the flags of `argv` parsed over its
+    config (a flag given wins). ValueError, one line, for a flag that cannot change."""
     doc = json.loads((run_dir / "run.json").read_text())
     plan = Plan(**doc)
     plan.incarnation += 1
-    old = RunConfig(**plan.config)
-    changes = {k: v for k, v in given.items() if k != "resume" and getattr(old, k) != v}
+    old = saved_config(plan)
+    new = parse(RunConfig, argv, prog="tadpole run", default=old)
+    changes = {
+        f.name: getattr(new, f.name)
+        for f in dataclasses.fields(RunConfig)
+        if f.name != "resume" and getattr(new, f.name) != getattr(old, f.name)
+    }
     for name in changes:
         if name in FIXED:
             flag = "--" + name.replace("_", "-")
@@ -476,10 +480,3 @@ def resume_plan(run_dir: Path, given: dict[str, Any], cuda: bool | None = None) 
     plan.config = dataclasses.asdict(config)
     plan.changed = sorted(changes)
     return plan
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """`tadpole run` flags, one per RunConfig field."""
-    parser = ArgumentParser(prog="tadpole run", description=RunConfig.__doc__)
-    add_arguments(parser, RunConfig)
-    return parser

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from tadpole.common.plot import plot, read_evaluations, read_metrics
 from tadpole.common.tasks import reports_success
-from tadpole.job.plan import Plan, RunConfig
+from tadpole.job.plan import Plan, saved_config
 from tadpole.models import prompt_note
 
 
@@ -17,7 +17,7 @@ def say(line: str) -> None:
 
 def opening(plan: Plan, run_dir: Path, seed_steps: int) -> None:
     """What will run: the task, its length, the scorer and why, the flags a resume changed."""
-    cfg = RunConfig(**plan.config)
+    cfg = saved_config(plan)
     total = int(cfg.steps or 0)
     what = plan.scorer + (f" ({plan.model})" if plan.model else "")
     say(f"{cfg.task} for {total} env steps; run folder {run_dir}")

@@ -25,7 +25,6 @@ acknowledged), then the learner (final checkpoint), then the reward servers.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -34,17 +33,16 @@ import time
 from pathlib import Path
 
 from tadpole.common.signals import stop_on_signals, wait_stopped
-from tadpole.config import from_args
+from tadpole.config import parse
 from tadpole.job import report
 from tadpole.job.backend import Backend, Interrupted, LearnerWatch, RunFailed
 from tadpole.job.plan import (
     Plan,
     RunConfig,
-    build_parser,
     check_config,
-    given_options,
     make_plan,
     resume_plan,
+    saved_config,
     tdmpc_config,
 )
 from tadpole.job.progress import Progress
@@ -57,7 +55,7 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
 
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "run.json").write_text(json.dumps(dataclasses.asdict(plan), indent=2) + "\n")
-    cfg = RunConfig(**plan.config)
+    cfg = saved_config(plan)
     total = int(cfg.steps or 0)  # make_plan / resume_plan set it
     report.opening(plan, run_dir, int(tdmpc_config(cfg, plan.preset).seed_steps))
     backend = backend if backend is not None else LocalBackend(plan, run_dir)
@@ -114,13 +112,9 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(argv if argv is not None else sys.argv[1:])
-    args = build_parser().parse_args(argv)
-    return run_from_args(args, argv)
-
-
-def run_from_args(args: argparse.Namespace, argv: list[str]) -> int:
+    config = parse(RunConfig, argv, prog="tadpole run")
     try:  # nothing has started and no run folder exists yet
-        plan, run_dir, backend = prepare(from_args(RunConfig, args), argv)
+        plan, run_dir, backend = prepare(config, argv)
     except (ValueError, FileNotFoundError) as e:  # FileNotFoundError: ModelNotFoundError
         print(f"tadpole run: {e}", file=sys.stderr)
         return 2
@@ -135,8 +129,8 @@ def prepare(config: RunConfig, argv: list[str]) -> tuple[Plan, Path, Backend | N
         run_dir = Path(config.resume)
         if not (run_dir / "run.json").exists():
             raise ValueError(f"{run_dir} has no run.json to resume")
-        plan = resume_plan(run_dir, given_options(argv))
-        config = RunConfig(**plan.config)
+        plan = resume_plan(run_dir, argv)
+        config = saved_config(plan)
     else:
         check_config(config)
         tdmpc_config(config, config.preset or "")  # a bad --set item

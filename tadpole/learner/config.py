@@ -11,13 +11,11 @@ code, where `step` counts environment transitions stored in the replay buffer.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
-from tadpole.config import ArgumentParser, add_arguments
+from tadpole.config import apply_overrides
 
 
 def linear_schedule(start: float, end: float, duration: int, step: int) -> float:
@@ -365,47 +363,9 @@ class LearnConfig:
         default=None, metadata={"help": "PEM certificate chain: serve over TLS (with --tls-key)"}
     )
     tls_key: str | None = field(default=None, metadata={"help": "PEM private key for --tls-cert"})
+    log_level: str = field(default="WARNING", metadata={"help": "Python logging level"})
 
     def tdmpc(self) -> TDMPCConfig:
         """The preset for the task (or the named one) with the KEY=VALUE overrides applied."""
         base = PRESETS[self.preset] if self.preset else preset_for(self.task)
-        return apply_overrides(base, self.set)
-
-
-def apply_overrides(cfg: TDMPCConfig, items: Sequence[str]) -> TDMPCConfig:
-    """`["seed_steps=1000", "lr=3e-4"]` -> a copy of `cfg` with those fields, typed by field."""
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
-    values: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        key = key.strip().replace("-", "_")
-        if not sep or key not in fields:
-            raise ValueError(
-                f"bad TD-MPC override {item!r}: expected KEY=VALUE, KEY one of the "
-                f"TDMPCConfig fields"
-            )
-        current = getattr(cfg, key)
-        try:
-            if isinstance(current, bool):
-                if raw.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError(raw)
-                values[key] = raw.lower() in ("true", "1")
-            elif isinstance(current, tuple):
-                values[key] = tuple(
-                    type(c)(v) for c, v in zip(current, raw.split(","), strict=True)
-                )
-            else:
-                values[key] = type(current)(raw)
-        except ValueError:
-            raise ValueError(
-                f"bad TD-MPC override {item!r}: {key} is a {type(current).__name__}"
-            ) from None
-    return dataclasses.replace(cfg, **values)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """`tadpole learn` flags, one per LearnConfig field (no torch import to build it)."""
-    parser = ArgumentParser(prog="tadpole learn", description=LearnConfig.__doc__)
-    add_arguments(parser, LearnConfig)
-    parser.add_argument("--log-level", default="WARNING")
-    return parser
+        return apply_overrides(base, self.set, "TD-MPC")

@@ -48,9 +48,8 @@ from tadpole.common.grpc_server import (
 )
 from tadpole.common.signals import stop_on_signals, wait_stopped
 from tadpole.common.transport import Slots
-from tadpole.config import from_args
-from tadpole.learner.config import LearnConfig, build_parser
-from tadpole.learner.config import apply_overrides as apply_overrides  # re-exported
+from tadpole.config import parse
+from tadpole.learner.config import LearnConfig
 from tadpole.learner.core import Learner
 from tadpole.learner.servicer import SERVICE_NAME, LearnerServicer
 from tadpole.protos import learner_pb2_grpc
@@ -183,9 +182,8 @@ def _final_plot(run_dir: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper())
-    config = from_args(LearnConfig, args)
+    config = parse(LearnConfig, sys.argv[1:] if argv is None else argv, prog="tadpole learn")
+    logging.basicConfig(level=config.log_level.upper())
     if config.token is None and os.environ.get(TOKEN_ENV):  # read once, here at the entry point
         config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
     if allow_open_from_env():

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import sys
@@ -29,7 +28,7 @@ from tadpole.common.grpc_server import (
 )
 from tadpole.common.serve_config import ServeConfig
 from tadpole.common.signals import stop_on_signals, wait_stopped
-from tadpole.config import from_args
+from tadpole.config import parse
 
 SHUTDOWN_GRACE_S = 2.0
 """`tadpole serve` lets in-flight calls finish this long after SIGTERM (then at most ~2 s more)."""
@@ -53,9 +52,9 @@ def say(line: str) -> None:
     print(f"tadpole serve: {line}", flush=True)
 
 
-def settings(args: argparse.Namespace) -> ServeConfig:
+def settings(argv: list[str]) -> ServeConfig:
     """The config of the flags; $TADPOLE_TOKEN and $TADPOLE_ALLOW_NO_TOKEN read once, here."""
-    config = from_args(ServeConfig, args)
+    config = parse(ServeConfig, argv, prog="tadpole serve")
     if config.token is None and os.environ.get(TOKEN_ENV):
         config = dataclasses.replace(config, token=os.environ[TOKEN_ENV])
     if allow_open_from_env():
@@ -218,7 +217,7 @@ def _metrics_line(config: ServeConfig, metrics_http: Any, http: Any) -> str:
     return "off (set --metrics-port, or --http-port for /metrics there)"
 
 
-def serve(args: argparse.Namespace) -> int:
+def main(argv: list[str] | None = None) -> int:
     """`tadpole serve`: check, listen, load, serve until Ctrl-C or SIGTERM, stop in bound."""
     from tadpole.common.threads import configure_torch
     from tadpole.server.metrics import Metrics
@@ -233,7 +232,7 @@ def serve(args: argparse.Namespace) -> int:
             threads = configure_torch()
         except ValueError as e:
             raise Refused(str(e)) from None
-        config = settings(args)
+        config = settings(sys.argv[1:] if argv is None else argv)
         check_policy(config)
         stop = threading.Event()  # Ctrl-C or SIGTERM, installed before anything loads
         stop_on_signals(stop)

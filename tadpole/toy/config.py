@@ -5,11 +5,8 @@
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
 from typing import Literal
-
-from tadpole.config import add_arguments
 
 SWEEP_LEVELS = (100, 200, 300, 400, 500, 600, 700, 800, 900)
 """Noise levels of eval-reward's sweep."""
@@ -20,7 +17,8 @@ class TrainToyConfig:
     """`tadpole train-toy-model DIR`: train the toy cartpole diffusion model into DIR."""
 
     dir: str = field(
-        default="", metadata={"help": "output model folder (DiffusionScorer loads it)"}
+        default="",
+        metadata={"help": "output model folder (DiffusionScorer loads it)", "positional": True},
     )
     task: str = field(
         default="cartpole-swingup", metadata={"help": "cartpole task whose frames are rendered"}
@@ -102,35 +100,3 @@ class EvalRewardConfig:
             raise ValueError(f"frames must be at least 6 (two per group), got {self.frames}")
         if self.sweep_frames < 2 or self.batch < 1 or self.policy_steps < 0:
             raise ValueError("sweep_frames must be >= 2, batch >= 1 and policy_steps >= 0")
-
-
-def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add DIR and every TrainToyConfig flag to `parser` (also for a `tadpole` subcommand)."""
-    parser.add_argument("dir", metavar="DIR", help=_help(TrainToyConfig, "dir"))
-    add_arguments(parser, TrainToyConfig)
-    for action in parser._actions:  # DIR is positional: hide the --dir flag the field gives
-        if "--dir" in action.option_strings:
-            action.help = argparse.SUPPRESS
-
-
-def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add every EvalRewardConfig flag to `parser` (also for a `tadpole` subcommand)."""
-    add_arguments(parser, EvalRewardConfig)
-
-
-def build_train_parser() -> argparse.ArgumentParser:
-    """`train-toy-model` flags: TrainToyConfig's, with the output folder as the positional DIR."""
-    parser = argparse.ArgumentParser(prog="train-toy-model", description=TrainToyConfig.__doc__)
-    add_train_arguments(parser)
-    return parser
-
-
-def build_eval_parser() -> argparse.ArgumentParser:
-    """`eval-reward` flags: EvalRewardConfig's."""
-    parser = argparse.ArgumentParser(prog="eval-reward", description=EvalRewardConfig.__doc__)
-    add_eval_arguments(parser)
-    return parser
-
-
-def _help(cls: type, name: str) -> str:
-    return str(cls.__dataclass_fields__[name].metadata["help"])  # type: ignore[attr-defined]

@@ -22,7 +22,6 @@ through the shared math in `tadpole.server.reward`.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -34,12 +33,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from tadpole.config import from_args
+from tadpole.config import parse
 from tadpole.server.reward import VARIANTS, RewardVariant, variant_reward
 from tadpole.server.scorer import ScoreJob, Scorer
-from tadpole.toy.config import SWEEP_LEVELS, EvalRewardConfig, add_eval_arguments, build_eval_parser
+from tadpole.toy.config import SWEEP_LEVELS, EvalRewardConfig
 
-__all__ = ["EvalRewardConfig", "add_eval_arguments", "evaluate", "main", "run", "score_variants"]
+__all__ = ["EvalRewardConfig", "evaluate", "main", "run", "score_variants"]
 
 
 def score_variants(
@@ -312,13 +311,12 @@ def evaluate(config: EvalRewardConfig) -> dict[str, Any]:
     return report
 
 
-def run(args: argparse.Namespace) -> int:
-    """Evaluate from parsed flags (`add_eval_arguments`); print the table; 2 on bad input."""
+def run(config: EvalRewardConfig) -> int:
+    """Evaluate with `config`; print the table; 2 on bad input."""
     from tadpole.server.models import ModelNotFoundError, offline
 
     offline()
     try:
-        config = from_args(EvalRewardConfig, args)
         report = evaluate(config)
     except (ValueError, ModelNotFoundError) as e:
         print(f"eval-reward: {e}", file=sys.stderr)
@@ -334,7 +332,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point: `python -m tadpole.toy.evaluate [--model DIR] [flags]`."""
-    return run(build_eval_parser().parse_args(argv))
+    argv = sys.argv[1:] if argv is None else argv
+    return run(parse(EvalRewardConfig, argv, prog="tadpole eval-reward"))
 
 
 if __name__ == "__main__":

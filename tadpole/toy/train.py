@@ -22,7 +22,6 @@ records the steps done, and `--steps N --minutes 0` repeats the run exactly.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import math
 import sys
@@ -34,10 +33,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from tadpole.config import from_args
-from tadpole.toy.config import TrainToyConfig, add_train_arguments, build_train_parser
+from tadpole.config import parse
+from tadpole.toy.config import TrainToyConfig
 
-__all__ = ["TrainToyConfig", "add_train_arguments", "main", "run", "train"]
+__all__ = ["TrainToyConfig", "main", "train"]
 
 HELDOUT_SEED_OFFSET = 1_000_003
 """Held-out frames are drawn from seed + this, apart from the training frames."""
@@ -266,28 +265,15 @@ def reproduce_command(config: TrainToyConfig, steps: int) -> str:
     return f"python -m tadpole.toy.train {config.dir} " + " ".join(flags)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The flags of TrainToyConfig, with the output folder as the positional DIR."""
-    return build_train_parser()
-
-
-def run(args: argparse.Namespace) -> int:
-    """Train from parsed flags (`add_train_arguments`); 2 on bad settings."""
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: `tadpole train-toy-model DIR [flags]`."""
     from tadpole.server.models import offline
 
+    argv = sys.argv[1:] if argv is None else argv
+    config = parse(TrainToyConfig, argv, prog="tadpole train-toy-model")
     offline()
-    try:
-        config = from_args(TrainToyConfig, args)
-    except ValueError as e:
-        print(f"train-toy-model: {e}", file=sys.stderr)
-        return 2
     train(config)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point: `python -m tadpole.toy.train DIR [flags]`."""
-    return run(build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":
