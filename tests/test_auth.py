@@ -24,8 +24,8 @@ from PIL import Image
 from prometheus_client.parser import text_string_to_metric_families
 
 from tadpole.client import AsyncRewardClient, RewardClient
-from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.common.auth import MALFORMED, MISSING, WRONG, bearer_reason, token_matches
+from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.http import HttpServer, Metrics, create_app
 from tadpole.server.mock import MockScorer
 from tadpole.server.scorer import ScoreJob

@@ -122,7 +122,9 @@ def test_no_import_cycles_between_package_modules():
     assert not found, "import cycles: " + "; ".join(" <-> ".join(c) for c in found)
 
 
-@pytest.mark.parametrize("path", sorted(_modules().values()), ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize(
+    "path", sorted(_modules().values()), ids=lambda p: str(p.relative_to(ROOT))
+)
 def test_no_file_is_long_without_a_reason(path):
     lines = path.read_text().count("\n")
     if lines <= MAX_LINES:
