@@ -31,8 +31,9 @@ import pytest
 import yaml
 from packaging.specifiers import SpecifierSet
 
+from tadpole.config import parse
 from tadpole.job import resources as job_resources
-from tadpole.job.plan import build_parser
+from tadpole.job.plan import RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 KUBE = ROOT / "deploy" / "kubernetes"
@@ -334,7 +335,7 @@ def run_argv() -> list[Any]:
     entry = one("RayJob")["spec"]["entrypoint"].replace('"$run"', "/runs/humanoid-stand")
     entry = entry.replace("run=/runs/humanoid-stand;", "")
     commands = [c.split("; fi")[0] for c in entry.split("exec ")[1:]]
-    parsed = [build_parser().parse_args(shlex.split(c)[2:]) for c in commands]
+    parsed = [parse(RunConfig, shlex.split(c)[2:], prog="tadpole run") for c in commands]
     fresh = [a for a in parsed if not a.resume]
     resumed = [a for a in parsed if a.resume]
     assert len(fresh) == 1 and len(resumed) == 1, commands
@@ -411,7 +412,7 @@ def test_slurm_script_runs_tadpole_with_flags_it_has():
               "$ENVS_PER_ACTOR": "1", "$REWARD_REPLICAS": "1", "$RUN_DIR": "r",
               "$address": "127.0.0.1:6379"}  # fmt: skip
     argv = [values.get(a, a).replace("$share", "0.5") for a in argv]
-    args = build_parser().parse_args(argv[2:])
+    args = parse(RunConfig, argv[2:], prog="tadpole run")
     assert args.ray == "127.0.0.1:6379"
     requests = job_resources.parse_resources(args.resources)
     assert requests["reward"]["gpu_node"] and requests["actor"]["cpu_node"]
@@ -497,7 +498,7 @@ def test_slurm_script_runs_the_job_once_every_node_joined(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "3 Ray nodes up" in out.stdout and len(nodes) == 3
     argv = (tmp_path / "tadpole-argv").read_text().splitlines()
-    args = build_parser().parse_args(argv[1:])
+    args = parse(RunConfig, argv[1:], prog="tadpole run")
     requests = job_resources.parse_resources(args.resources)
     # two replicas and the learner share the one GPU without asking for more than it has
     assert requests["reward"]["GPU"] * 2 + requests["learner"]["GPU"] <= 1.0
