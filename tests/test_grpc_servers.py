@@ -341,6 +341,17 @@ def _argv(name: str, tmp_path: Path, port_file: Path) -> list[str]:
     return [*TADPOLE, "serve", "--scorer", "mock", "--no-warmup", *video, *common]
 
 
+def _bound_address(proc: subprocess.Popen[str], port_file: Path) -> str:
+    """The server's address once its port file is there (the port file is its "listening");
+    fails if the process exits first."""
+    until = time.monotonic() + 300
+    while not port_file.exists():  # a poll of a file the child writes: no event to wait on
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        assert time.monotonic() < until, "the server did not start"
+        time.sleep(0.05)
+    return f"127.0.0.1:{int(port_file.read_text())}"
+
+
 def _load(channel: grpc.Channel, work: Callable[[grpc.Channel], object], stop: threading.Event):
     while not stop.is_set():
         try:
@@ -364,12 +375,7 @@ def test_sigterm_under_load_exits_0_within_grace_plus_2s(name, tmp_path):
     )
     stop = threading.Event()
     try:
-        until = time.monotonic() + 300
-        while not port_file.exists():
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            assert time.monotonic() < until, "the server did not start"
-            time.sleep(0.05)
-        address = f"127.0.0.1:{int(port_file.read_text())}"
+        address = _bound_address(proc, port_file)
         channel = grpc.insecure_channel(address)
         from tadpole.health import wait_serving
 
@@ -455,12 +461,7 @@ def test_sigterm_delivered_to_a_non_main_thread_still_exits_0(name, tmp_path):
         env=clean_env(),
     )
     try:
-        until = time.monotonic() + 300
-        while not port_file.exists():
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            assert time.monotonic() < until, "the server did not start"
-            time.sleep(0.05)
-        with grpc.insecure_channel(f"127.0.0.1:{int(port_file.read_text())}") as channel:
+        with grpc.insecure_channel(_bound_address(proc, port_file)) as channel:
             from tadpole.health import wait_serving
 
             wait_serving(channel, name, 300)
