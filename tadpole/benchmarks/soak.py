@@ -46,12 +46,16 @@ class Tally:
         self.lock = threading.Lock()
         self.statuses: dict[str, Counter[str]] = defaultdict(Counter)
         self.latency: dict[str, list[float]] = defaultdict(list)
+        self.why: dict[str, list[str]] = defaultdict(list)
+        """The first failures of each good kind: status and the server's (or client's) text."""
 
-    def add(self, kind: str, status: str, seconds: float) -> None:
+    def add(self, kind: str, status: str, seconds: float, detail: str = "") -> None:
         with self.lock:
             self.statuses[kind][status] += 1
             if kind in GOOD and status in ("OK", "200"):
                 self.latency[kind].append(seconds)
+            elif kind in GOOD and len(self.why[kind]) < 5:
+                self.why[kind].append(f"{status} after {seconds:.2f} s: {detail}"[:300])
 
     def total(self) -> int:
         with self.lock:
@@ -96,14 +100,15 @@ class Client:
         self.http.close()
         self.channel.close()
 
-    def call(self, kind: str) -> str:
-        """Make one call of `kind`; its status (a gRPC code name or an HTTP status)."""
+    def call(self, kind: str) -> tuple[str, str]:
+        """Make one call of `kind`; its status (a gRPC code name or an HTTP status) and, for
+        a failure, what the server or the client library said."""
         try:
-            return getattr(self, kind.replace("-", "_"))()
+            return getattr(self, kind.replace("-", "_"))(), ""
         except grpc.RpcError as e:
-            return code_of(e)
+            return code_of(e), str(e.details()) if hasattr(e, "details") else str(e)
         except (httpx.HTTPError, OSError) as e:
-            return type(e).__name__
+            return type(e).__name__, f"{e!r} (cause: {e.__cause__!r})"
 
     def grpc_score(self) -> str:
         self.score(self.request, timeout=30)
@@ -189,8 +194,8 @@ def main(argv: list[str] | None = None) -> int:
             while not stop.is_set():
                 kind = client.rng.choices(kinds, weights)[0]
                 started = time.monotonic()
-                status = client.call(kind)
-                tally.add(kind, status, time.monotonic() - started)
+                status, detail = client.call(kind)
+                tally.add(kind, status, time.monotonic() - started, detail)
         finally:
             client.close()
 
@@ -234,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{percentile(lat, 99) * 1000:.1f} ms ({len(lat)} calls)"
             )
         print(f"  good calls that failed: {failed_good}; server log lines: {server.log_lines}")
+        for kind, why in sorted(tally.why.items()):
+            for line in why:
+                print(f"    {kind} failed: {line}")
         if server.tail:
             print(f"  last server log line: {server.tail[-1]}")
     finally:
