@@ -2,14 +2,17 @@
 
 - probe 1: bodies that declare 64 MiB and trickle bytes hold only what arrived, so scoring
   goes on over both protocols;
-- probe 5: overload is refused 429 at once at the default bound, before the body is read;
-  sockets that never send a request head cannot deny the clients that do;
+- probe 5: overload is refused 429 at once at the default bound, before the body is read, by
+  the listening socket itself when the request came whole; sockets that never send a request
+  head cannot deny the clients that do;
 - probe 7b: a 100 KB request head is refused 431.
 Every wait is on an event or a counter, never on a sleep.
 """
 
 from __future__ import annotations
 
+import gc
+import select
 import socket
 
 import grpc
@@ -21,6 +24,8 @@ from test_server_limits import GatedScorer, wait_until
 from tadpole.common.serve_config import ServeConfig
 from tadpole.protos import reward_pb2, reward_pb2_grpc
 from tadpole.server.http import MAX_HEAD_BYTES, HttpServer, create_app
+from tadpole.server.http.guard import HttpAdmission
+from tadpole.server.http.listener import bind_listeners
 
 PROMPT = "a person standing"
 BATCH = np.zeros((1, 8, 8, 3), np.uint8)
@@ -122,6 +127,10 @@ def test_overload_is_refused_at_once_at_the_default_bound(serve):
         data = answer(refused)
         assert status_of(data) == 429 and b"retry-after: 1" in data.lower()
         assert b"64 HTTP scoring requests are in progress" in data
+        unsent = connect(port)  # its head declares a body it never sends
+        unsent.sendall(head(10**6))
+        assert status_of(answer(unsent)) == 429  # refused at its head: no body is awaited
+        unsent.close()
         assert not scorer.gate.is_set()  # answered while the model was still held
         scorer.gate.set()
         assert [status_of(answer(conn)) for conn in held] == [200] * limit
@@ -237,5 +246,75 @@ def test_a_slot_taken_at_the_head_comes_back_when_the_route_never_runs(serve):
         assert statuses == [401] * 3 + [422] * 3
         slots = app.state.admission.slots
         wait_until(lambda: slots.in_use == 0, "every slot came back")
+    finally:
+        http.stop()
+
+
+def test_the_listener_refuses_a_whole_score_request_past_the_bound_at_the_accept():
+    """Past the bound, a score request whose head and body came with its connection is
+    answered 429 by the listening socket (no HTTP connection is made of it); one within the
+    bound takes its slot there; anything else is handed on unread, to the connection guard."""
+    refused: list[int] = []
+    admission = HttpAdmission(lambda: 1, refused.append)
+    (listener,) = bind_listeners("127.0.0.1", 0, 16, admission)
+    port = listener.getsockname()[1]
+
+    def accepted() -> socket.socket | None:
+        """The next connection handed on, or None when the pending ones were all answered."""
+        select.select([listener], [], [], 60)
+        try:
+            return listener.accept()[0]
+        except BlockingIOError:
+            return None
+
+    clients = [connect(port) for _ in range(5)]
+    try:
+        clients[0].sendall(head(len(BODY)) + BODY)
+        admitted = accepted()
+        assert admitted is not None and admission.slots.in_use == 1  # its slot, taken here
+        ticket = admission.claim(admitted.fileno())
+        assert ticket is not None and admission.claim(admitted.fileno()) is None  # once
+
+        clients[1].sendall(head(len(BODY)) + BODY)
+        assert accepted() is None  # answered at the accept
+        data = answer(clients[1])
+        assert status_of(data) == 429 and b"retry-after: 1" in data.lower()
+        assert b"1 HTTP scoring requests are in progress" in data and refused == [429]
+
+        for client, sent in (
+            (clients[2], b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n"),  # not scoring
+            (clients[3], head(len(BODY))),  # its body is not in: the guard refuses at the head
+        ):
+            client.sendall(sent)
+            conn = accepted()
+            assert conn is not None and conn.recv(65536, socket.MSG_PEEK) == sent  # unread
+            conn.close()
+        assert refused == [429] and admission.slots.in_use == 1
+
+        ticket.release()
+        clients[4].sendall(head(len(BODY)) + BODY)
+        unclaimed = accepted()
+        assert unclaimed is not None and admission.slots.in_use == 1
+        unclaimed.close()  # gone before any protocol claimed its slot
+        del unclaimed
+        gc.collect()
+        assert admission.slots.in_use == 0  # the slot came back with the socket
+        admitted.close()
+    finally:
+        for client in clients:
+            client.close()
+        listener.close()
+
+
+def test_a_loaded_core_freezes_what_startup_made(serve):
+    """Full collections walked every object of startup (a 200-250 ms pause of the event loop
+    about every 1.5 s under overload); once a model is loaded they are frozen out of them."""
+    server = serve(scorer="mock")
+    http = HttpServer(create_app(lambda: server.core))
+    port = http.start()
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            assert client.get("/healthz").status_code == 200
+        assert gc.get_freeze_count() > 0
     finally:
         http.stop()

@@ -4,8 +4,10 @@ scorers with a model time per call, `--http-port`); part of `tadpole bench hosti
 - `trickle` (probe 1): 5 connections declare a 64 MiB body and send a byte every 3 s while
   good gRPC and HTTP clients score: the fraction of good calls served on each protocol.
 - `http-overload` (probe 5): 300 HTTP clients, each sending its next request as soon as the
-  last is answered (1 s after a 429, as its Retry-After says): the time from the start to the
-  first 429, the p50/p99 time to a refusal, and the statuses.
+  last is answered (1 s after a 429, as its Retry-After says, so the refused ones come back
+  together, a burst a second): the time from the start to the first 429, the p50/p99 time to
+  a refusal (from the call's start, its connect included, to the status line), the share of
+  calls served and answered, the statuses and the load average.
 - `slowloris` (probe 5): 1500 sockets that send half a request head and reconnect as soon as
   they are closed, beside good HTTP clients: the fraction of good requests served.
 - `heads` (probe 7b): a request with a 100 KB header: its status.
@@ -54,21 +56,38 @@ def raise_fd_limit() -> int:
 
 
 async def http_call(port: int, data: bytes = REQUEST, timeout: float = 30.0) -> str:
-    """One request on its own connection: the status ("429"), or what went wrong."""
+    """One request on its own connection: the status ("429"), or what went wrong.
+
+    On the loop's bare socket calls (no transport, stream or task of its own): in a burst of
+    hundreds of calls at once, this client's own work is what each one waits behind, so it
+    is kept small beside the server's, whose time it is meant to measure."""
+    loop = asyncio.get_running_loop()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setblocking(False)
     try:
-        reader, writer = await asyncio.wait_for(asyncio.open_connection("127.0.0.1", port), timeout)
-    except (OSError, TimeoutError):
-        return "connect failed"
-    try:
-        writer.write(data)
-        line = await asyncio.wait_for(reader.readline(), timeout)
+        try:
+            async with asyncio.timeout(timeout):
+                await loop.sock_connect(sock, ("127.0.0.1", port))
+        except (OSError, TimeoutError):
+            return "connect failed"
+        answer = b""
+        try:
+            async with asyncio.timeout(timeout):
+                await loop.sock_sendall(sock, data)
+                while b"\n" not in answer:
+                    chunk = await loop.sock_recv(sock, 65536)
+                    if not chunk:
+                        break
+                    answer += chunk
+        except TimeoutError:
+            return "timeout"
+        except OSError:
+            if not answer:
+                return "reset"
+        line = answer.split(b"\n", 1)[0]
         return line.split(b" ", 2)[1].decode() if line.startswith(b"HTTP/") else "closed"
-    except TimeoutError:
-        return "timeout"
-    except OSError:
-        return "reset"
     finally:
-        writer.close()
+        sock.close()
 
 
 def percentile_ms(values: list[float], q: float) -> str:
@@ -135,7 +154,8 @@ def trickle(address: str, port: int, seconds: float, n: int = 5) -> dict[str, fl
         f"  trickle: {n} bodies declaring 64 MiB, a byte every 3 s, for {seconds:g} s: served "
         f"gRPC {served['grpc']:.0%} of {sum(tallies['grpc'].values())}, HTTP "
         f"{served['http']:.0%} of {sum(tallies['http'].values())} "
-        f"({dict(tallies['grpc'])}, {dict(tallies['http'])})"
+        f"({dict(tallies['grpc'])}, {dict(tallies['http'])}); "
+        f"load average {os.getloadavg()[0]:.2f}"
     )
     return served
 
@@ -159,19 +179,23 @@ def http_overload(port: int, clients: int, seconds: float) -> dict[str, float]:
         await asyncio.gather(*(client() for _ in range(clients)))
         return results, started
 
+    load_before = os.getloadavg()[0]
     results, started = asyncio.run(run())
     statuses = Counter(s for _, _, s in results)
     refusals = [done - sent for sent, done, s in results if s == "429"]
     served = [done - sent for sent, done, s in results if s == "200"]
     first = min((done - started for _, done, s in results if s == "429"), default=float("nan"))
     p99 = float(np.percentile(refusals, 99)) if refusals else float("nan")
+    answered = (statuses["200"] + statuses["429"]) / max(1, len(results))
     print(
         f"  http-overload: {clients} clients for {seconds:g} s: first 429 at "
         f"{first * 1000:.0f} ms; time to a refusal p50 {percentile_ms(refusals, 50)}, p99 "
         f"{p99 * 1000:.0f} ms; served p50 {percentile_ms(served, 50)}, p99 "
-        f"{percentile_ms(served, 99)}; {dict(statuses)}"
+        f"{percentile_ms(served, 99)}; served {statuses['200'] / max(1, len(results)):.0%} "
+        f"of {len(results)} calls, answered (200 or 429) {answered:.0%}; {dict(statuses)}; "
+        f"load average {load_before:.2f} -> {os.getloadavg()[0]:.2f}"
     )
-    return {"first_429_s": first, "p99_refusal_s": p99}
+    return {"first_429_s": first, "p99_refusal_s": p99, "answered": answered}
 
 
 def slowloris(port: int, sockets: int, seconds: float, good: int = 8) -> float:
@@ -212,7 +236,7 @@ def slowloris(port: int, sockets: int, seconds: float, good: int = 8) -> float:
     print(
         f"  slowloris: {sockets} reconnecting sockets ({connects} connections) for "
         f"{seconds:g} s: good requests served {fraction:.0%} of {sum(statuses.values())} "
-        f"({dict(statuses)})"
+        f"({dict(statuses)}); load average {os.getloadavg()[0]:.2f}"
     )
     return fraction
 

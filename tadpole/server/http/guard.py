@@ -25,6 +25,7 @@ log lines about refusals are rate limited (`RateLimitedLog`), never tracebacks.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import time
@@ -65,6 +66,27 @@ class RateLimitedLog:
         log.warning(message + suffix, *args)
 
 
+# --- the collector -------------------------------------------------------------------------
+
+
+_frozen = False
+
+
+def freeze_startup_objects() -> None:
+    """Once per process, when a model is first seen loaded: move every object made so far
+    (imports, the model, the app) out of the collector's reach (`gc.freeze`).
+
+    They live as long as the process, yet each full collection walked them all: at the
+    defaults, a 200-250 ms pause of every thread, the event loop's too, about every 1.5 s
+    under load, and so the p99 of every refusal. Only objects made since are walked now
+    (a few ms). Nothing is collected first: that would be one such pause, and what garbage
+    startup left is small and made once."""
+    global _frozen
+    if not _frozen:
+        _frozen = True
+        gc.freeze()
+
+
 # --- scoring in progress -------------------------------------------------------------------
 
 
@@ -93,6 +115,8 @@ class HttpAdmission:
         self._limit = limit
         self.on_refused = on_refused  # counts an early refusal (the metrics)
         self._slots: Slots | None = None
+        self._refusal: tuple[str, bytes] | None = None  # (detail, the whole 429 response)
+        self._handed: dict[int, Ticket] = {}  # slots taken at the accept, by connection fd
 
     @property
     def slots(self) -> Slots:
@@ -125,6 +149,27 @@ class HttpAdmission:
         self.take()
         return Ticket(self.slots)
 
+    def hand(self, fd: int) -> Ticket | None:
+        """At the accept of a connection (file descriptor `fd`) that holds a whole score
+        request: take its slot for it, kept until its protocol claims it (`claim`); None when
+        every slot is taken."""
+        if self.full():
+            return None
+        ticket = self.ticket()
+        self._handed[fd] = ticket
+        return ticket
+
+    def claim(self, fd: int) -> Ticket | None:
+        """The slot taken at the accept of the connection of `fd`, if any (once)."""
+        return self._handed.pop(fd, None) if self._handed else None
+
+    def drop(self, fd: int, ticket: Ticket) -> None:
+        """The connection of `fd` is gone: free the slot taken at its accept, unclaimed or
+        not (`Ticket.release` frees it once)."""
+        if self._handed.get(fd) is ticket:
+            del self._handed[fd]
+        ticket.release()
+
     def early_refusal(self) -> bytes | None:
         """For a score request whose head just arrived: the whole 429 response when every slot
         is taken (sent before the body is read, without routing), else None."""
@@ -132,7 +177,9 @@ class HttpAdmission:
             return None
         reject = self.refuse()
         self.on_refused(reject.status)
-        return raw_response(reject)
+        if self._refusal is None or self._refusal[0] != reject.detail:
+            self._refusal = (reject.detail, raw_response(reject))
+        return self._refusal[1]  # the same bytes while the same number is in progress
 
 
 def raw_response(reject: Reject) -> bytes:
@@ -211,6 +258,22 @@ def _content_length(head: bytes) -> int:
     return -1
 
 
+def refusable_head(data: bytes) -> int | None:
+    """For the first bytes of a connection: the size of the whole request when they begin
+    with a score request's complete head of a plain Content-Length (head and body), else None
+    (another request, a head not all in, a chunked or unsized body)."""
+    if not data.startswith(_SCORE_HEADS):
+        return None
+    end = data.find(b"\r\n\r\n", 0, MAX_HEAD_BYTES + 4)
+    if end < 0:
+        return None
+    head = data[:end]
+    length = _content_length(head)
+    if length < 0 or b"transfer-encoding" in head.lower():
+        return None
+    return end + 4 + length
+
+
 def guarded_protocol(
     header_timeout_s: float,
     body_timeout_s: float,
@@ -253,6 +316,9 @@ def guarded_protocol(
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
             super().connection_made(transport)
+            if admission is not None:  # its first request's slot, if taken at the accept
+                sock = transport.get_extra_info("socket")
+                self._ticket = None if sock is None else admission.claim(sock.fileno())
             if len(self.connections) > max_connections:
                 victim = self._victim()
                 if victim is not None:
@@ -297,6 +363,9 @@ def guarded_protocol(
                 return False
             end = data.find(b"\r\n\r\n")
             if self.conn.trailing_data[0] or end < 0:
+                return False
+            if self._ticket is not None:  # its slot was taken at the accept (`listener`)
+                self.app_state = {**self._shared_state, "http_slot": self._ticket}
                 return False
             refusal = admission.early_refusal()
             if refusal is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 import threading
 import time
 from typing import Any
@@ -13,6 +14,7 @@ from fastapi import FastAPI
 
 from tadpole.common.auth import read_tls_files
 from tadpole.server.http.guard import RateLimitedLog, guarded_protocol
+from tadpole.server.http.listener import bind_listeners
 
 log = logging.getLogger("tadpole.server.http")
 
@@ -34,8 +36,9 @@ class HttpServer:
     """uvicorn in a background thread; `start()` returns the bound port (port 0 picks one).
 
     With `tls_cert` and `tls_key` (PEM files) it serves HTTPS. Connections are bounded in
-    number and in the time a request head and body may take (`guarded_protocol`), and accept
-    errors (out of file descriptors) are logged as rate-limited lines, not tracebacks.
+    number and in the time a request head and body may take (`guarded_protocol`), overload
+    is refused at the accept where it can be (`listener`), and accept errors (out of file
+    descriptors) are logged as rate-limited lines, not tracebacks.
     """
 
     def __init__(
@@ -53,6 +56,9 @@ class HttpServer:
     ):
         self.host = host
         self.scheme = "http" if read_tls_files(tls_cert, tls_key) is None else "https"
+        self._admission = getattr(app.state, "admission", None)
+        self._backlog = min(2048, max_connections)
+        self._listeners: list[socket.socket] = []
         config = uvicorn.Config(
             app,
             host=host,
@@ -65,9 +71,9 @@ class HttpServer:
                 header_timeout_s,
                 body_timeout_s,
                 max_connections,
-                getattr(app.state, "admission", None),
+                self._admission,
             ),
-            backlog=min(2048, max_connections),
+            backlog=self._backlog,
         )
         self.server = uvicorn.Server(config)
         self._thread: threading.Thread | None = None
@@ -75,6 +81,10 @@ class HttpServer:
 
     def start(self, timeout: float = 10.0) -> int:
         """Listen; returns the bound port, or raises OSError if it cannot."""
+        refusing = self._admission if self.scheme == "http" else None  # TLS: cannot peek
+        self._listeners = bind_listeners(
+            self.host, self.server.config.port, self._backlog, refusing
+        )
         self._thread = threading.Thread(target=self._run, name="tadpole-http", daemon=True)
         self._thread.start()
         until = time.monotonic() + timeout
@@ -92,9 +102,12 @@ class HttpServer:
         try:
             with asyncio.Runner() as runner:
                 runner.get_loop().set_exception_handler(_quiet_loop_errors)
-                runner.run(self.server.serve())
-        except SystemExit:  # uvicorn exits when it cannot bind; start() reports it
+                runner.run(self.server.serve(sockets=self._listeners))
+        except SystemExit:  # uvicorn exits when its startup fails; start() reports it
             pass
+        finally:
+            for sock in self._listeners:
+                sock.close()
 
     def stop(self, timeout: float = 5.0) -> bool:
         """Stop accepting, let in-flight requests finish (grace_s), then stop the thread.
