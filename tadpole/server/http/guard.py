@@ -13,10 +13,14 @@ Kept apart, so that no kind of client shuts out another:
   message limit per connection (413 past it). A client that declares 64 MiB and trickles a
   byte holds one byte, until the body timeout answers 408.
 - **Scoring in progress** (`HttpAdmission`): the HTTP requests that hold a body and wait for
-  the batcher are bounded (`--http-max-inflight`); past it a request is refused 429 at once,
-  by the connection itself as soon as the head is in (`HttpAdmission.early_refusal`: no
-  parsing, no routing, no task, so a refusal costs little more than the accept). A slot is
-  taken only once the body is in, so slow bodies do not hold it.
+  the batcher are bounded (`--http-max-inflight`); past it a request is refused 429 at once:
+  by the accept thread when it came whole with its connection (`listener`: no transport,
+  protocol, task or parsing, and no wait for the event loop), else by the connection itself
+  as soon as the head is in (`HttpAdmission.early_refusal`: no parsing, no routing, no
+  task). A slot is taken only once the body is in (at the accept, or at the head, for a
+  request that came whole), so slow bodies do not hold it.
+- **The collector** (`freeze_startup_objects`): once a model is loaded, what startup made is
+  frozen out of full collections, which otherwise paused every thread for 200-250 ms.
 
 Refusals of the core's kind (429, 499, 503, 504) come from `tadpole.common.status.status_for`;
 log lines about refusals are rate limited (`RateLimitedLog`), never tracebacks.
@@ -149,15 +153,16 @@ class HttpAdmission:
         self.take()
         return Ticket(self.slots)
 
-    def hand(self, fd: int) -> Ticket | None:
+    def admit(self, fd: int) -> Ticket | bytes:
         """At the accept of a connection (file descriptor `fd`) that holds a whole score
-        request: take its slot for it, kept until its protocol claims it (`claim`); None when
-        every slot is taken."""
-        if self.full():
-            return None
-        ticket = self.ticket()
-        self._handed[fd] = ticket
-        return ticket
+        request: its slot, kept for its protocol to claim (`claim`), or, when every slot is
+        taken, the whole 429 response (counted as refused). Safe from any thread."""
+        refused = self.slots.try_take()  # the one check, under the slots' lock
+        if refused is None:
+            ticket = Ticket(self.slots)
+            self._handed[fd] = ticket
+            return ticket
+        return self._refusal_bytes(rejected(Overloaded(refused)))
 
     def claim(self, fd: int) -> Ticket | None:
         """The slot taken at the accept of the connection of `fd`, if any (once)."""
@@ -175,11 +180,16 @@ class HttpAdmission:
         is taken (sent before the body is read, without routing), else None."""
         if not self.full():
             return None
-        reject = self.refuse()
+        return self._refusal_bytes(self.refuse())
+
+    def _refusal_bytes(self, reject: Reject) -> bytes:
+        """`reject` counted (`on_refused`) and as a whole response (the same bytes while the
+        same number is in progress)."""
         self.on_refused(reject.status)
-        if self._refusal is None or self._refusal[0] != reject.detail:
-            self._refusal = (reject.detail, raw_response(reject))
-        return self._refusal[1]  # the same bytes while the same number is in progress
+        cached = self._refusal
+        if cached is None or cached[0] != reject.detail:
+            cached = self._refusal = (reject.detail, raw_response(reject))
+        return cached[1]
 
 
 def raw_response(reject: Reject) -> bytes:
