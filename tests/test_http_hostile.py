@@ -14,7 +14,6 @@ from __future__ import annotations
 import gc
 import select
 import socket
-import threading
 
 import grpc
 import httpx
@@ -108,8 +107,8 @@ def test_declared_but_unsent_bytes_do_not_shut_out_scoring(serve):
 def test_overload_is_refused_at_once_at_the_default_bound(serve):
     """Before: 300 clients got no 429 at all, only waits of 5-11 s and then resets. Now the
     request past `http_max_inflight` (64 by default) is answered 429 while the model is still
-    held, so it never waited in the queue; one whose body is not sent, at its head; and one
-    that came whole, by the accept thread, even while the event loop is stuck."""
+    held, so it never waited in the queue (one that came whole, by the listening socket; one
+    whose body is not sent, at its head)."""
     scorer = GatedScorer()
     server = serve(scorer_factory=lambda: scorer)
     limit = ServeConfig().http_max_inflight
@@ -118,7 +117,6 @@ def test_overload_is_refused_at_once_at_the_default_bound(serve):
     http = HttpServer(app, max_connections=4 * limit)
     port = http.start()
     held = [connect(port) for _ in range(limit)]
-    unstick = threading.Event()
     try:
         for conn in held:
             conn.sendall(head(len(BODY)) + BODY)
@@ -134,21 +132,11 @@ def test_overload_is_refused_at_once_at_the_default_bound(serve):
         unsent.sendall(head(10**6))
         assert status_of(answer(unsent)) == 429  # refused at its head: no body is awaited
         unsent.close()
-        stuck, unstick = threading.Event(), threading.Event()
-        http._loop.call_soon_threadsafe(lambda: (stuck.set(), unstick.wait(60)))
-        assert stuck.wait(60)  # the event loop is busy: a refusal does not wait for it
-        while_stuck = connect(port)
-        while_stuck.settimeout(30)  # (the loop stays stuck for 60 s)
-        while_stuck.sendall(head(len(BODY)) + BODY)
-        data = answer(while_stuck)
-        unstick.set()
-        assert status_of(data) == 429 and b"retry-after: 1" in data.lower()
         assert not scorer.gate.is_set()  # answered while the model was still held
         scorer.gate.set()
         assert [status_of(answer(conn)) for conn in held] == [200] * limit
         assert score_once(port) == 200  # the slots came back
     finally:
-        unstick.set()
         scorer.gate.set()
         for conn in held:
             conn.close()

@@ -14,11 +14,11 @@ Kept apart, so that no kind of client shuts out another:
   byte holds one byte, until the body timeout answers 408.
 - **Scoring in progress** (`HttpAdmission`): the HTTP requests that hold a body and wait for
   the batcher are bounded (`--http-max-inflight`); past it a request is refused 429 at once:
-  by the accept thread when it came whole with its connection (`listener`: no transport,
-  protocol, task or parsing, and no wait for the event loop), else by the connection itself
-  as soon as the head is in (`HttpAdmission.early_refusal`: no parsing, no routing, no
-  task). A slot is taken only once the body is in (at the accept, or at the head, for a
-  request that came whole), so slow bodies do not hold it.
+  by the listening socket when it came whole with its connection (`listener`: no transport,
+  protocol, task or parsing), else by the connection itself as soon as the head is in
+  (`HttpAdmission.early_refusal`: no parsing, no routing, no task). A slot is taken only
+  once the body is in (at the accept, or at the head, for a request that came whole), so
+  slow bodies do not hold it.
 - **The collector** (`freeze_startup_objects`): once a model is loaded, what startup made is
   frozen out of full collections, which otherwise paused every thread for 200-250 ms.
 
@@ -156,7 +156,7 @@ class HttpAdmission:
     def admit(self, fd: int) -> Ticket | bytes:
         """At the accept of a connection (file descriptor `fd`) that holds a whole score
         request: its slot, kept for its protocol to claim (`claim`), or, when every slot is
-        taken, the whole 429 response (counted as refused). Safe from any thread."""
+        taken, the whole 429 response (counted as refused)."""
         refused = self.slots.try_take()  # the one check, under the slots' lock
         if refused is None:
             ticket = Ticket(self.slots)

@@ -1,5 +1,4 @@
-"""`HttpServer`: uvicorn in a background thread, behind an accept thread and the connection
-guard."""
+"""`HttpServer`: uvicorn in a background thread, behind the connection guard."""
 
 from __future__ import annotations
 
@@ -15,7 +14,7 @@ from fastapi import FastAPI
 
 from tadpole.common.auth import read_tls_files
 from tadpole.server.http.guard import RateLimitedLog, guarded_protocol
-from tadpole.server.http.listener import Acceptor, bind_listeners
+from tadpole.server.http.listener import bind_listeners
 
 log = logging.getLogger("tadpole.server.http")
 
@@ -37,10 +36,9 @@ class HttpServer:
     """uvicorn in a background thread; `start()` returns the bound port (port 0 picks one).
 
     With `tls_cert` and `tls_key` (PEM files) it serves HTTPS. Connections are bounded in
-    number and in the time a request head and body may take (`guarded_protocol`). A thread of
-    its own accepts connections (`listener.Acceptor`): it refuses overload there where it can,
-    without waiting for the event loop, and hands every other connection to the loop; accept
-    errors (out of file descriptors) are logged as rate-limited lines, not tracebacks.
+    number and in the time a request head and body may take (`guarded_protocol`), overload
+    is refused at the accept where it can be (`listener`), and accept errors (out of file
+    descriptors) are logged as rate-limited lines, not tracebacks.
     """
 
     def __init__(
@@ -61,9 +59,6 @@ class HttpServer:
         self._admission = getattr(app.state, "admission", None)
         self._backlog = min(2048, max_connections)
         self._listeners: list[socket.socket] = []
-        self._acceptor: Acceptor | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._opening: set[asyncio.Task[Any]] = set()  # connections being set up on the loop
         config = uvicorn.Config(
             app,
             host=host,
@@ -95,72 +90,30 @@ class HttpServer:
         until = time.monotonic() + timeout
         while not self.server.started:
             if not self._thread.is_alive():
-                self._close_listeners()
                 raise OSError(f"could not listen on {self.host}:{self.server.config.port}")
             if time.monotonic() > until:
                 self.stop()
                 raise TimeoutError(f"HTTP server not started within {timeout} s")
             time.sleep(0.01)
-        self._acceptor = Acceptor(
-            self._listeners, self._loop, self._hand_on, self._accept_failed, self._backlog
-        )
-        self._acceptor.start()
-        self.port = int(self._listeners[0].getsockname()[1])
+        self.port = int(self.server.servers[0].sockets[0].getsockname()[1])
         return self.port
 
     def _run(self) -> None:
         try:
             with asyncio.Runner() as runner:
-                self._loop = runner.get_loop()
-                self._loop.set_exception_handler(_quiet_loop_errors)
-                # no sockets for uvicorn: the Acceptor accepts, and hands connections on
-                runner.run(self.server.serve(sockets=[]))
+                runner.get_loop().set_exception_handler(_quiet_loop_errors)
+                runner.run(self.server.serve(sockets=self._listeners))
         except SystemExit:  # uvicorn exits when its startup fails; start() reports it
             pass
-
-    def _hand_on(self, conns: list[socket.socket]) -> None:
-        """On the loop: make each accepted connection an HTTP connection (the guard's)."""
-        for conn in conns:
-            task = asyncio.ensure_future(self._open(conn))
-            self._opening.add(task)
-            task.add_done_callback(self._opening.discard)
-
-    async def _open(self, conn: socket.socket) -> None:
-        loop = asyncio.get_running_loop()
-        config = self.server.config
-        try:
-            conn.setblocking(False)
-            await loop.connect_accepted_socket(self._protocol, conn, ssl=config.ssl)
-        except Exception as e:  # a reset while opening, a failed TLS handshake...
-            conn.close()
-            _LOOP_LOG("HTTP: could not open an accepted connection: %s", e)
-
-    def _protocol(self) -> asyncio.Protocol:
-        """A connection's protocol, as uvicorn makes it for the sockets it accepts itself."""
-        server = self.server
-        return server.config.http_protocol_class(  # type: ignore[call-arg]
-            config=server.config,
-            server_state=server.server_state,
-            app_state=server.lifespan.state,
-            _loop=self._loop,
-        )
-
-    def _accept_failed(self, error: OSError) -> None:
-        _LOOP_LOG("HTTP: accept failed: %s", error)
-
-    def _close_listeners(self) -> None:
-        for sock in self._listeners:
-            sock.close()
+        finally:
+            for sock in self._listeners:
+                sock.close()
 
     def stop(self, timeout: float = 5.0) -> bool:
         """Stop accepting, let in-flight requests finish (grace_s), then stop the thread.
 
         Waits `timeout` for that, then forces the connections closed and waits one second
         more; returns whether the server thread ended."""
-        if self._acceptor is not None:  # no new connections from here on
-            self._acceptor.stop()
-            self._acceptor = None
-        self._close_listeners()
         if self._thread is None:
             return True
         self.server.should_exit = True
