@@ -320,7 +320,8 @@ def guarded_protocol(
 
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
-            self.conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
+            if self.config.h11_max_incomplete_event_size != MAX_HEAD_BYTES:  # HttpServer's has
+                self.conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
             self._shared_state = self.app_state
             self._ticket: Ticket | None = None
 

@@ -13,7 +13,7 @@ import uvicorn
 from fastapi import FastAPI
 
 from tadpole.common.auth import read_tls_files
-from tadpole.server.http.guard import RateLimitedLog, guarded_protocol
+from tadpole.server.http.guard import MAX_HEAD_BYTES, RateLimitedLog, guarded_protocol
 from tadpole.server.http.listener import bind_listeners
 
 log = logging.getLogger("tadpole.server.http")
@@ -74,6 +74,7 @@ class HttpServer:
                 self._admission,
             ),
             backlog=self._backlog,
+            h11_max_incomplete_event_size=MAX_HEAD_BYTES,  # the guard's head bound, made once
         )
         self.server = uvicorn.Server(config)
         self._thread: threading.Thread | None = None
