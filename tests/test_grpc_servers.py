@@ -476,3 +476,49 @@ def test_sigterm_delivered_to_a_non_main_thread_still_exits_0(name, tmp_path):
     out = proc.stdout.read() if proc.stdout else ""
     assert code == 0, out[-2000:]
     assert "shutting down" in out and "Traceback" not in out
+
+
+# -- what start-up made is frozen out of the collector ----------------------------------------
+
+FREEZE_PROBE = """
+import gc, os, sys, threading
+import grpc
+from pathlib import Path
+from tadpole.cli import main
+from tadpole.health import wait_serving
+name, argv = sys.argv[1], sys.argv[2:]
+port_file = Path(argv[argv.index("--port-file") + 1])
+def probe():
+    while not port_file.exists():
+        threading.Event().wait(0.05)
+    with grpc.insecure_channel(f"127.0.0.1:{int(port_file.read_text())}") as channel:
+        wait_serving(channel, name, 300)
+    print("frozen", gc.get_freeze_count(), flush=True)
+    os._exit(0)
+threading.Thread(target=probe, daemon=True).start()
+main(argv)
+"""
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.slow) if n == "tadpole.v1.LearnerService" else n
+        for n in sorted(STARTERS)
+    ],
+)
+def test_a_serving_process_has_frozen_what_start_up_made(name, tmp_path):
+    """Full collections walked every object of start-up (the model, the imports): a
+    200-250 ms pause of every thread about every 1.5 s under load. Once serving, `tadpole
+    serve` and `tadpole learn` have frozen them out of the collector."""
+    argv = _argv(name, tmp_path, tmp_path / "port")[3:]  # after `python -m tadpole`
+    out = subprocess.run(
+        [sys.executable, "-c", FREEZE_PROBE, name, *argv],
+        capture_output=True,
+        text=True,
+        env=clean_env(),
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    frozen = int(out.stdout.split("frozen", 1)[1].split()[0])
+    assert frozen > 10_000, out.stdout  # the imports and the model, not a handful

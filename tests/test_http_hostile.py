@@ -305,17 +305,3 @@ def test_the_listener_refuses_a_whole_score_request_past_the_bound_at_the_accept
         for client in clients:
             client.close()
         listener.close()
-
-
-def test_a_loaded_core_freezes_what_startup_made(serve):
-    """Full collections walked every object of startup (a 200-250 ms pause of the event loop
-    about every 1.5 s under overload); once a model is loaded they are frozen out of them."""
-    server = serve(scorer="mock")
-    http = HttpServer(create_app(lambda: server.core))
-    port = http.start()
-    try:
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
-            assert client.get("/healthz").status_code == 200
-        assert gc.get_freeze_count() > 0
-    finally:
-        http.stop()

@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from tadpole.common.auth import TOKEN_ENV, read_tls_files, validate_token
+from tadpole.common.collector import freeze_startup_objects
 from tadpole.common.grpc_server import (
     GrpcServer,
     allow_open_from_env,
@@ -135,6 +136,7 @@ class LearnerServer:
 def run(config: LearnConfig, stop: threading.Event | None = None) -> int:
     server = LearnerServer(config)
     port = server.start()
+    freeze_startup_objects()  # the agent and replay are loaded: they live as long as the process
     write_port_file(config.port_file, port)
     lr = server.learner
     print(

@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 from tadpole.common.auth import TOKEN_ENV, validate_token
+from tadpole.common.collector import freeze_startup_objects
 from tadpole.common.grpc_server import (
     STOP_BOUND_S,
     allow_open_from_env,
@@ -258,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:
             raise Refused(f"loading the scorer failed: {type(e).__name__}: {e}", 1) from None
         if core is not None:
+            freeze_startup_objects()  # loaded: what exists now lives as long as the process
             _serving(config, server, core)
             wait_stopped(stop)
     except Refused as e:

@@ -19,8 +19,6 @@ Kept apart, so that no kind of client shuts out another:
   (`HttpAdmission.early_refusal`: no parsing, no routing, no task). A slot is taken only
   once the body is in (at the accept, or at the head, for a request that came whole), so
   slow bodies do not hold it.
-- **The collector** (`freeze_startup_objects`): once a model is loaded, what startup made is
-  frozen out of full collections, which otherwise paused every thread for 200-250 ms.
 
 Refusals of the core's kind (429, 499, 503, 504) come from `tadpole.common.status.status_for`;
 log lines about refusals are rate limited (`RateLimitedLog`), never tracebacks.
@@ -29,7 +27,6 @@ log lines about refusals are rate limited (`RateLimitedLog`), never tracebacks.
 from __future__ import annotations
 
 import asyncio
-import gc
 import json
 import logging
 import time
@@ -71,24 +68,6 @@ class RateLimitedLog:
 
 
 # --- the collector -------------------------------------------------------------------------
-
-
-_frozen = False
-
-
-def freeze_startup_objects() -> None:
-    """Once per process, when a model is first seen loaded: move every object made so far
-    (imports, the model, the app) out of the collector's reach (`gc.freeze`).
-
-    They live as long as the process, yet each full collection walked them all: at the
-    defaults, a 200-250 ms pause of every thread, the event loop's too, about every 1.5 s
-    under load, and so the p99 of every refusal. Only objects made since are walked now
-    (a few ms). Nothing is collected first: that would be one such pause, and what garbage
-    startup left is small and made once."""
-    global _frozen
-    if not _frozen:
-        _frozen = True
-        gc.freeze()
 
 
 # --- scoring in progress -------------------------------------------------------------------

@@ -44,7 +44,6 @@ from tadpole.server.http.guard import (
     HttpAdmission,
     Ticket,
     await_result,
-    freeze_startup_objects,
     read_body,
 )
 from tadpole.server.http.schemas import (
@@ -102,7 +101,6 @@ def create_app(
         c = core()
         if c is not None:
             metrics.attach(c)
-            freeze_startup_objects()  # loaded: what exists now lives as long as the process
         return c
 
     def depth() -> float:
