@@ -612,3 +612,55 @@ def test_openapi_states_every_per_field_limit(serve, http):
         {"seeds": list(range(10))},
     ):
         assert not validator.is_valid({**good, **bad}), bad
+
+
+FRAMES_ROUTES = {
+    "/v1/score": json_body,
+    "/v1/explain": lambda batch: {
+        "prompt": PROMPT,
+        "frames": base64.b64encode(batch.tobytes()).decode(),
+        "shape": list(batch.shape),
+        "seeds": ["0"] * len(batch),
+        "noise_levels": [500],
+    },
+}
+
+
+@pytest.mark.parametrize("path", sorted(FRAMES_ROUTES))
+def test_every_frames_route_keeps_one_lifecycle(path, serve, http, frames):
+    """`/v1/score` and `/v1/explain` go through one lifecycle (`http/lifecycle.py`): 503 while
+    loading, 415 before the body is read, the deadline of `timeout_s` or `X-Timeout-Seconds`
+    (before: explain ignored the header), and a slot given back whatever the answer."""
+    from test_server_limits import GatedScorer, wait_until
+
+    body = FRAMES_ROUTES[path]
+    assert assert_one_line(http(lambda: None).post(path, json=body(frames[:1])), 503)
+    scorer = GatedScorer()
+    server = serve(scorer_factory=lambda: scorer, max_batch=1, max_delay_ms=0)
+    app = create_app(lambda: server.core)
+    http_server = HttpServer(app, "127.0.0.1", 0)
+    port = http_server.start()
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30) as client:
+            wrong = client.post(path, content=b"x", headers={"content-type": "text/plain"})
+            assert assert_one_line(wrong, 415).startswith("Content-Type must be")
+            stub = reward_pb2_grpc.RewardServiceStub(
+                grpc.insecure_channel(f"127.0.0.1:{server.port}")
+            )
+            request = reward_pb2.ScoreRequest(
+                prompt=PROMPT, frames=frames[:1].tobytes(), shape=[1, 64, 64, 3]
+            )
+            blocker = stub.Score.future(request, timeout=120)
+            assert scorer.entered.wait(60)
+            for late in (
+                client.post(path, json=body(frames[:1]), headers={"x-timeout-seconds": "0.1"}),
+                client.post(path, json=body(frames[:1]), params={"timeout_s": 0.05}),
+            ):
+                assert assert_one_line(late, 504) == "deadline passed before scoring"
+            scorer.gate.set()
+            blocker.result()
+            assert client.post(path, json=body(frames[:1])).status_code == 200
+            slots = app.state.admission.slots
+            wait_until(lambda: slots.in_use == 0, "every HTTP scoring slot was given back")
+    finally:
+        http_server.stop()

@@ -12,19 +12,24 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from concurrent import futures
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Any
 
-from fastapi import FastAPI, Query, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi import FastAPI, Request
+from fastapi.responses import Response
 from google.protobuf import json_format
 from starlette.concurrency import run_in_threadpool
-from starlette.requests import ClientDisconnect
 
-from tadpole.common.status import NotReady
 from tadpole.protos import reward_pb2
 from tadpole.server.http.codec import JSON, Reject, media_type, rejected
-from tadpole.server.http.guard import BodyBudget, HttpAdmission, await_result, read_body
+from tadpole.server.http.guard import HttpAdmission, await_result
+from tadpole.server.http.lifecycle import (
+    Served,
+    TimeoutHeader,
+    TimeoutQuery,
+    deadline_of,
+    remaining,
+    serve_frames,
+)
 from tadpole.server.http.schemas import ERRORS
 from tadpole.server.metrics import Metrics
 
@@ -77,52 +82,37 @@ def explain_route(
     )
     async def explain(
         request: Request,
-        timeout_s: Annotated[
-            float | None,
-            Query(gt=0, allow_inf_nan=False, description="Deadline, seconds from arrival"),
-        ] = None,
+        timeout_s: TimeoutQuery = None,
+        x_timeout_seconds: TimeoutHeader = None,
     ) -> Response:
         """Per frame and noise level: noised frame, cond and uncond predictions, difference."""
-        started = time.perf_counter()
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        status, frames = 500, 0
-        budget: BodyBudget | None = None
-        slot = False
-        try:
-            c = current()
-            if c is None:
-                raise rejected(NotReady("the model is still loading"))
+        deadline = deadline_of(time.monotonic(), timeout_s, x_timeout_seconds)
+
+        def prepare(request: Request) -> None:
             if media_type(request.headers.get("content-type")) != JSON:
                 raise Reject(415, f"Content-Type must be {JSON}")
-            budget = BodyBudget(c.admission)
-            try:
-                body = await read_body(
-                    request, c.config.max_message_bytes, budget, c.config.http_body_timeout_s
-                )
-            except ClientDisconnect:
-                raise rejected(futures.CancelledError()) from None
-            admission.take()
-            slot = True
+
+        async def work(c: ScoringCore, body: bytes, _: None) -> Served:
             message = await run_in_threadpool(_decode, body)
+            left = remaining(deadline)
             try:
                 plan, future = explain_call(c, message, deadline)
             except Exception as e:  # InvalidRequest, Unsupported, QueueFull, BatcherClosed
                 raise rejected(e) from None
-            remaining = None if deadline is None else deadline - time.monotonic()
-            terms = await await_result(request, future, remaining)  # type: ignore[arg-type]
+            terms = await await_result(request, future, left)  # type: ignore[arg-type]
             answer = explain_response(c, plan, terms)  # type: ignore[arg-type]
             content = json_format.MessageToJson(
                 answer, preserving_proto_field_name=True, indent=None
             )
-            status, frames = 200, plan.job.n
-            return Response(content, media_type=JSON)
-        except Reject as e:
-            status = e.status
-            return JSONResponse({"detail": e.detail}, status_code=e.status, headers=e.headers)
-        finally:
-            if slot:
-                admission.release()
-            if budget is not None:
-                budget.release()
-            seconds = time.perf_counter() - started
-            metrics.observe_request("http-explain", str(status), seconds, frames)
+            return Served(content, JSON, plan.job.n)
+
+        return await serve_frames(
+            request,
+            kind="http-explain",
+            current=current,
+            admission=admission,
+            metrics=metrics,
+            deadline=deadline,
+            prepare=prepare,
+            work=work,
+        )

@@ -12,10 +12,9 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from concurrent import futures
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Any
 
-from fastapi import Depends, FastAPI, Header, Query, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
@@ -23,11 +22,10 @@ from google.protobuf import json_format
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic.json_schema import models_json_schema
 from starlette.concurrency import run_in_threadpool
-from starlette.requests import ClientDisconnect
 
 import tadpole
 from tadpole.common.auth import http_token_guard
-from tadpole.common.batcher import DeadlineExpired, http_caller
+from tadpole.common.batcher import http_caller
 from tadpole.common.serve_config import ServeConfig
 from tadpole.common.status import NotReady, one_line
 from tadpole.server.http.codec import (
@@ -40,11 +38,18 @@ from tadpole.server.http.codec import (
 )
 from tadpole.server.http.explain import explain_route
 from tadpole.server.http.guard import (
-    BodyBudget,
     HttpAdmission,
-    Ticket,
     await_result,
-    read_body,
+)
+from tadpole.server.http.lifecycle import (
+    LOADING,
+    Served,
+    TimeoutHeader,
+    TimeoutQuery,
+    deadline_of,
+    error_response,
+    remaining,
+    serve_frames,
 )
 from tadpole.server.http.schemas import (
     CONTENT_TYPE,
@@ -71,7 +76,6 @@ log = logging.getLogger("tadpole.server.http")
 INLINE_DECODE_BYTES = 1 << 20
 """Bodies up to this size are decoded on the event loop; larger ones in a worker thread."""
 
-LOADING = "the model is still loading"
 
 Core = Callable[[], "ScoringCore | None"]
 
@@ -125,10 +129,6 @@ def create_app(
     return app
 
 
-def _error(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse({"detail": detail}, status_code=status, headers=headers)
-
-
 def _error_handlers(app: FastAPI, metrics: Metrics) -> None:
     """Invalid query or header parameters: 422 in one line; anything unexpected: 500."""
 
@@ -140,12 +140,12 @@ def _error_handlers(app: FastAPI, metrics: Metrics) -> None:
         detail = one_line(f"{where}: {first.get('msg', 'invalid')}" if where else "invalid")
         if request.url.path == "/v1/score":
             metrics.observe_request("http", "422", 0.0, 0)
-        return _error(422, detail)
+        return error_response(422, detail)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.error("unexpected error on %s: %r", request.url.path, exc)
-        return _error(500, f"internal error: {type(exc).__name__}")
+        return error_response(500, f"internal error: {type(exc).__name__}")
 
 
 def _token_guard(token: str | None, metrics: Metrics) -> tuple[list[Any], dict[int | str, Any]]:
@@ -161,11 +161,6 @@ def _token_guard(token: str | None, metrics: Metrics) -> tuple[list[Any], dict[i
         401: {"model": Error, "description": "Missing or wrong bearer token"}
     }
     return [Depends(http_token_guard(token, on_reject=on_reject))], responses
-
-
-def _deadline(arrived: float, *timeouts: float | None) -> float | None:
-    given = [t for t in timeouts if t is not None]
-    return arrived + min(given) if given else None
 
 
 def _score_route(
@@ -186,65 +181,45 @@ def _score_route(
     )
     async def score(
         request: Request,
-        timeout_s: Annotated[
-            float | None,
-            Query(gt=0, allow_inf_nan=False, description="Deadline, seconds from arrival"),
-        ] = None,
-        x_timeout_seconds: Annotated[
-            float | None,
-            Header(gt=0, allow_inf_nan=False, description="Deadline, seconds from arrival"),
-        ] = None,
+        timeout_s: TimeoutQuery = None,
+        x_timeout_seconds: TimeoutHeader = None,
     ) -> Response:
         """One reward per frame with its align and rec terms (gRPC `Score`)."""
-        started = time.perf_counter()
-        deadline = _deadline(time.monotonic(), timeout_s, x_timeout_seconds)
-        frames, status = 0, 500
-        budget: BodyBudget | None = None
-        slot: Ticket | None = getattr(request.state, "http_slot", None)  # taken at the head
-        try:
-            c = current()
-            if c is None:
-                raise rejected(NotReady(LOADING))
+        deadline = deadline_of(time.monotonic(), timeout_s, x_timeout_seconds)
+
+        def prepare(request: Request) -> tuple[str, str]:
             encoding = MEDIA_TYPES.get(media_type(request.headers.get("content-type")))
             if encoding is None:
                 raise Reject(415, f"Content-Type must be {JSON} or {MSGPACK}")
             coding = request.headers.get("content-encoding", "identity").strip().lower()
             if coding != "identity":
                 raise Reject(415, f"Content-Encoding {coding!r} is not supported")
-            answer = response_encoding(request.headers.get("accept"), encoding)
-            budget = BodyBudget(c.admission)
-            try:
-                body = await read_body(
-                    request, c.config.max_message_bytes, budget, c.config.http_body_timeout_s
-                )
-            except ClientDisconnect:
-                raise rejected(futures.CancelledError()) from None
-            if slot is None:  # only now: a body still arriving holds no scoring slot
-                slot = admission.ticket()
+            return encoding, response_encoding(request.headers.get("accept"), encoding)
+
+        async def work(c: ScoringCore, body: bytes, encodings: tuple[str, str]) -> Served:
+            encoding, answer = encodings
             if len(body) <= INLINE_DECODE_BYTES:
                 job = to_job(body, encoding, c)
             else:
                 job = await run_in_threadpool(to_job, body, encoding, c)
-            remaining = None if deadline is None else deadline - time.monotonic()
-            if remaining is not None and remaining <= 0:
-                raise rejected(DeadlineExpired())
+            left = remaining(deadline)
             try:
                 future = c.submit(job, deadline, http_caller(request.headers, request.client))
             except Exception as e:  # QueueFull, BatcherClosed
                 raise rejected(e) from None
-            terms = await await_result(request, future, remaining)
-            content = encode(terms, job, answer)
-            frames, status = job.n, 200
-            return Response(content, media_type=CONTENT_TYPE[answer])
-        except Reject as e:
-            status = e.status
-            return _error(e.status, e.detail, e.headers)
-        finally:
-            if slot is not None:
-                slot.release()
-            if budget is not None:
-                budget.release()
-            metrics.observe_request("http", str(status), time.perf_counter() - started, frames)
+            terms = await await_result(request, future, left)
+            return Served(encode(terms, job, answer), CONTENT_TYPE[answer], job.n)
+
+        return await serve_frames(
+            request,
+            kind="http",
+            current=current,
+            admission=admission,
+            metrics=metrics,
+            deadline=deadline,
+            prepare=prepare,
+            work=work,
+        )
 
 
 def _info_routes(
@@ -265,7 +240,7 @@ def _info_routes(
         c = current()
         if c is None:
             e = rejected(NotReady(LOADING))
-            return _error(e.status, e.detail, e.headers)
+            return error_response(e.status, e.detail, e.headers)
         body = json_format.MessageToDict(
             c.info(), preserving_proto_field_name=True, always_print_fields_with_no_presence=True
         )
