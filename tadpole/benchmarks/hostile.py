@@ -37,6 +37,7 @@ from pathlib import Path
 
 import grpc
 import numpy as np
+import numpy.random  # noqa: F401  (np.random loads lazily, and its first use from several threads at once recurses)
 
 from tadpole.protos import reward_pb2, video_pb2
 

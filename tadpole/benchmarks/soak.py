@@ -22,6 +22,7 @@ import grpc
 import httpx
 import msgpack
 import numpy as np
+import numpy.random  # noqa: F401  (np.random loads lazily, and its first use from several threads at once recurses)
 
 from tadpole.benchmarks.hostile import SCORE, SCORE_VIDEO, ServerProcess, code_of
 from tadpole.protos import reward_pb2, video_pb2

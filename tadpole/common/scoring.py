@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+import numpy.random  # noqa: F401  (np.random loads lazily, and its first use from several threads at once recurses)
 
 from tadpole.common.wire import as_frame_batch
 
