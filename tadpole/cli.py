@@ -109,7 +109,7 @@ def _score(args: argparse.Namespace) -> int:
 
         variant, negative = default_variant(args.model)  # the toy's: contrastive
         if args.variant:
-            variant, negative = args.variant, None
+            variant, negative = args.variant, None  # argparse's choices: a RewardVariant
         negative = args.negative_prompt or negative
         if note := prompt_note(args.model, args.prompt, negative):  # a misspelt word
             print(f"tadpole score: {note}", file=sys.stderr)
@@ -120,7 +120,7 @@ def _score(args: argparse.Namespace) -> int:
                     args.prompt,
                     np.array([s], np.uint64),
                     noise_samples=max(1, args.noise_samples),
-                    variant=variant,
+                    variant=variant,  # type: ignore[arg-type]
                     negative_prompt=negative,
                 )
                 for im, s in zip(images, seeds, strict=True)
@@ -256,7 +256,7 @@ def parse_flags(command: str, rest: list[str]) -> object:
     import importlib
 
     flags = getattr(importlib.import_module(flags_module), flags_name)
-    if dataclasses.is_dataclass(flags):
+    if isinstance(flags, type) and dataclasses.is_dataclass(flags):
         return parse(flags, rest, prog=f"tadpole {command}")
     return flags().parse_args(rest)
 

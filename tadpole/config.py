@@ -50,7 +50,8 @@ def parse(cls: type[C], argv: Sequence[str], *, prog: str, default: C | None = N
     """The `cls` config of the command line `argv` (over `default`, if given). --help prints
     and exits 0; a bad flag or value exits 2 with one line on stderr, naming it."""
     # plain text: argparse-style help, no colour codes or box drawing (logs, CI, pipes)
-    tyro._experimental_options.update(backend="argparse", ansi_codes=False, utf8_boxes=False)
+    options = tyro._experimental_options
+    options["backend"], options["ansi_codes"], options["utf8_boxes"] = "argparse", False, False
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
@@ -130,7 +131,7 @@ def _config_fields(info: StructTypeInfo) -> StructConstructorSpec | None:
         )
         hint: Any = Annotated[hints[f.name], arg]
         if f.metadata.get("positional"):
-            hint = tyro.conf.Positional[hint]
+            hint = tyro.conf.Positional[hint]  # type: ignore[misc]
         specs.append(StructFieldSpec(name=f.name, type=hint, default=default, helptext=help_text))
     return StructConstructorSpec(instantiate=cls, fields=tuple(specs))
 
@@ -139,7 +140,7 @@ def apply_overrides(cfg: C, items: Sequence[str], what: str) -> C:
     """`["seed_steps=1000", "lr=3e-4", "noise_range=0.1,0.5"]` -> a copy of the dataclass
     `cfg` with those fields, each value read by tyro's parser for the field's type (a tuple's
     values are comma-separated). ValueError, one line, naming `what` and the item."""
-    from tyro.constructors import PrimitiveTypeInfo
+    from tyro.constructors import PrimitiveConstructorSpec, PrimitiveTypeInfo
 
     hints = typing.get_type_hints(type(cfg))
     fields = {f.name for f in dataclasses.fields(cfg)}  # type: ignore[arg-type]
@@ -153,6 +154,8 @@ def apply_overrides(cfg: C, items: Sequence[str], what: str) -> C:
                 f"{type(cfg).__name__} fields"
             )
         spec = ConstructorRegistry.get_primitive_spec(PrimitiveTypeInfo.make(hints[key], set()))
+        if not isinstance(spec, PrimitiveConstructorSpec):  # a nested config, say
+            raise ValueError(f"bad {what} override {item!r}: {key} cannot be set as KEY=VALUE")
         parts = raw.split(",") if isinstance(spec.nargs, int) and spec.nargs > 1 else [raw]
         try:
             if isinstance(spec.nargs, int) and len(parts) != spec.nargs:

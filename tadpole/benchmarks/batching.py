@@ -49,8 +49,12 @@ def batch_histogram(metrics_port: int) -> tuple[dict[float, int], float, float]:
         for le, n in re.findall(r'^tadpole_batch_units_bucket\{le="([^"]+)"\} (\S+)$', text, re.M)
         if le != "+Inf"
     }
-    total = float(re.search(r"^tadpole_batch_units_sum (\S+)$", text, re.M).group(1))
-    count = float(re.search(r"^tadpole_batch_units_count (\S+)$", text, re.M).group(1))
+    sums = [
+        re.search(rf"^tadpole_batch_units_{kind} (\S+)$", text, re.M) for kind in ("sum", "count")
+    ]
+    if sums[0] is None or sums[1] is None:
+        raise RuntimeError("the server's /metrics has no tadpole_batch_units histogram")
+    total, count = float(sums[0].group(1)), float(sums[1].group(1))
     return buckets, total, count
 
 

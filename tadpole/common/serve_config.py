@@ -272,6 +272,7 @@ class ServeConfig:
     def defaults(self) -> Defaults:
         from tadpole.server.requests import Defaults
 
+        assert self.variant is not None  # __post_init__ gave it the model's own
         return Defaults(
             noise_range=self.noise_range,
             w_align=self.w_align,

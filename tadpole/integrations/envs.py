@@ -73,8 +73,8 @@ class _TaskReward(gym.Wrapper):
         super().__init__(env)
         self.bonus = bonus
 
-    @property
-    def spec(self) -> Any:
+    @property  # gymnasium's Wrapper.spec is a writeable attribute there
+    def spec(self) -> Any:  # type: ignore[override]
         return self.env.unwrapped.spec
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
@@ -115,6 +115,9 @@ def make(
     if client is None:
         from tadpole.client import RewardClient
 
+        if reward_server is None:
+            raise ValueError(f"{task}: give reward_server='HOST:PORT' (or a client) to score")
+
         client = RewardClient(reward_server, token=token or os.environ.get("TADPOLE_TOKEN"))
     score_options = {"noise_range": env.noise_range, **(options.pop("score_options", None) or {})}
     prompt = env.task_spec.prompt if prompt is None else prompt
@@ -127,7 +130,12 @@ def register_all() -> None:
     """Register every id in `TASK_IDS` (idempotent)."""
     for env_id, task in TASK_IDS.items():
         if env_id not in gym.registry:
-            gym.register(env_id, entry_point=make, kwargs={"task": task}, disable_env_checker=True)
+            gym.register(
+                env_id,
+                entry_point=make,  # type: ignore[arg-type]  # gymnasium's EnvCreator protocol
+                kwargs={"task": task},
+                disable_env_checker=True,
+            )
 
 
 register_all()

@@ -442,7 +442,7 @@ FIXED = {
 def saved_config(plan: Plan) -> RunConfig:
     """The RunConfig a plan saved (run.json holds tuples as lists)."""
     hints = typing.get_type_hints(RunConfig)
-    values = {
+    values: dict[str, Any] = {
         k: tuple(v) if isinstance(v, list) and "tuple" in str(hints[k]) else v
         for k, v in plan.config.items()
     }

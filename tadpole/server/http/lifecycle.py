@@ -54,7 +54,7 @@ class Served:
     frames: int
 
 
-def error_response(status: int, detail: str, headers: dict[str, str] | None = None) -> Response:
+def error_response(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
     """The one error body of the HTTP API: `{"detail": ...}`."""
     return JSONResponse({"detail": detail}, status_code=status, headers=headers)
 

@@ -58,6 +58,7 @@ from tadpole.server.http.schemas import (
     MEDIA_TYPES,
     MSGPACK,
     SCORE_BODY,
+    Encoding,
     Error,
     Health,
     Info,
@@ -187,7 +188,7 @@ def _score_route(
         """One reward per frame with its align and rec terms (gRPC `Score`)."""
         deadline = deadline_of(time.monotonic(), timeout_s, x_timeout_seconds)
 
-        def prepare(request: Request) -> tuple[str, str]:
+        def prepare(request: Request) -> tuple[Encoding, Encoding]:
             encoding = MEDIA_TYPES.get(media_type(request.headers.get("content-type")))
             if encoding is None:
                 raise Reject(415, f"Content-Type must be {JSON} or {MSGPACK}")
@@ -196,7 +197,7 @@ def _score_route(
                 raise Reject(415, f"Content-Encoding {coding!r} is not supported")
             return encoding, response_encoding(request.headers.get("accept"), encoding)
 
-        async def work(c: ScoringCore, body: bytes, encodings: tuple[str, str]) -> Served:
+        async def work(c: ScoringCore, body: bytes, encodings: tuple[Encoding, Encoding]) -> Served:
             encoding, answer = encodings
             if len(body) <= INLINE_DECODE_BYTES:
                 job = to_job(body, encoding, c)
