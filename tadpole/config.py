@@ -5,7 +5,8 @@
 
 Conventions of a config field, read by the one rule below:
 - `metadata={"help": ...}`: the flag's --help text;
-- `metadata={"positional": True}`: a positional argument (`train-toy-model DIR`).
+- `metadata={"positional": True}`: a positional argument (`train-toy-model DIR`);
+- `metadata={"metavar": ...}`: the placeholder --help shows for its value.
 
 `max_batch` is `--max-batch`; a bool is `--x` / `--no-x`; a tuple takes its N values; a
 `Literal` lists its choices. Each default is stated once in --help: a None default, or a help
@@ -92,7 +93,8 @@ def flag(name: str) -> str:
 
 
 def _metavar(hint: Any) -> str | None:
-    """`INT` for `int | None` (tyro would say `{None}|INT`); None: tyro's own."""
+    """`INT` for `int | None`, `INT INT` for `tuple[int, int] | None` (tyro would say
+    `{None}|INT`, `{None}|{INT INT}`); None: tyro's own."""
     if get_origin(hint) not in (typing.Union, types.UnionType):
         return None
     rest = [a for a in get_args(hint) if a is not type(None)]
@@ -101,6 +103,8 @@ def _metavar(hint: Any) -> str | None:
     (inner,) = rest
     if get_origin(inner) is Literal:
         return "{" + ",".join(str(a) for a in get_args(inner)) + "}"
+    if get_origin(inner) is tuple and all(isinstance(a, type) for a in get_args(inner)):
+        return " ".join(a.__name__.upper() for a in get_args(inner))
     return inner.__name__.upper() if isinstance(inner, type) else None
 
 
@@ -127,7 +131,9 @@ def _config_fields(info: StructTypeInfo) -> StructConstructorSpec | None:
         help_text = str(f.metadata.get("help", ""))
         says = default in (None, [], ()) or bool(_SAYS_DEFAULT.search(help_text))
         arg = tyro.conf.arg(
-            help=help_text, help_behavior_hint="" if says else None, metavar=_metavar(hints[f.name])
+            help=help_text,
+            help_behavior_hint="" if says else None,
+            metavar=f.metadata.get("metavar") or _metavar(hints[f.name]),
         )
         hint: Any = Annotated[hints[f.name], arg]
         if f.metadata.get("positional"):

@@ -17,8 +17,11 @@ class TrainToyConfig:
     """`tadpole train-toy-model DIR`: train the toy cartpole diffusion model into DIR."""
 
     dir: str = field(
-        default="",
-        metadata={"help": "output model folder (DiffusionScorer loads it)", "positional": True},
+        metadata={
+            "help": "output model folder (DiffusionScorer loads it)",
+            "positional": True,
+            "metavar": "DIR",
+        },
     )
     task: str = field(
         default="cartpole-swingup", metadata={"help": "cartpole task whose frames are rendered"}
