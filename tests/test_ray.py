@@ -128,7 +128,10 @@ def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_clu
         added = wait_for("a third actor", lambda: placement(run_dir).get("actor-2"), proc, log)
         assert kind[added["node_id"]] == "cpu", added
 
-        wait_for("two episodes", lambda: len(episodes(run_dir)) >= 2, proc, log)
+        # each actor killed below has delivered an episode before (so its first id is in the log)
+        wait_for("an episode from actor-0 and from actor-1",
+                 lambda: {"actor-0", "actor-1"} <= {ep.actor_id for ep in episodes(run_dir)},
+                 proc, log)  # fmt: skip
         for name in ("actor-0", "reward-0"):  # kill the Ray worker process of each
             os.kill(placement(run_dir)[name]["worker_pid"], signal.SIGKILL)
             wait_for(f"{name} restarted by Ray",
