@@ -1,14 +1,19 @@
-"""Placement checked up front (tadpole.job.ray_fit) and the Ray flags' own checks, no Ray needed.
+"""Placement checked up front (tadpole.job.ray_fit) and the Ray flags' own checks, no Ray needed
+(with issue 24's small defects: --resources without --ray, a progress line past its total).
 
 The two-node tests in test_ray.py run the same checks against a real cluster.
 """
 
 from __future__ import annotations
 
+import io
+
 import pytest
 
 from tadpole.job.plan import RunConfig, check_counts
+from tadpole.job.progress import Progress
 from tadpole.job.ray_fit import fmt, live_nodes, place, shortfall
+from tadpole.protos import learner_pb2
 
 HEAD = {"CPU": 2.0, "head_node": 1.0, "memory": 8e9}
 WORKER = {"CPU": 3.0, "cpu_node": 3.0, "memory": 8e9}
@@ -75,3 +80,12 @@ def test_resources_without_ray_are_refused(ray):
     else:
         with pytest.raises(ValueError, match="--resources .* needs --ray ADDRESS"):
             check_counts(config)
+
+
+def test_the_progress_line_never_reads_past_the_total(tmp_path, capsys):
+    """The learner counts the steps of every actor's last episode too (1599 of 1500): the
+    line says 1500/1500."""
+    progress = Progress(tmp_path, 1500, 0, stream=io.StringIO())  # no terminal: plain lines
+    progress.update(learner_pb2.LearnerInfo(env_steps=1480, acted_steps=1599, seed_steps=80))
+    (line,) = capsys.readouterr().out.splitlines()
+    assert line.startswith("tadpole run: 1500/1500 env steps | "), line
