@@ -267,9 +267,11 @@ def test_a_given_sky_image_appears_in_the_rendered_sky(tmp_path) -> None:
             envs.make_env(task, render_size=16, render_quality="fast", sky=file)
 
 
-def test_the_sky_image_reaches_the_actor_the_job_and_the_gymnasium_factory(tmp_path) -> None:
-    """`tadpole actor --sky`, `tadpole run --sky` (run.json, the banner, each actor's argv)
-    and `gym.make(..., sky=)` all build the scene with the given sky image."""
+def test_the_sky_image_reaches_the_actor_the_job_and_the_gymnasium_factory(
+    tmp_path, capsys
+) -> None:
+    """`tadpole actor --sky` (its banner), `tadpole run --sky` (run.json, the banner, each
+    actor's argv) and `gym.make(..., sky=)` all build the scene with the given sky image."""
     import dataclasses
 
     import gymnasium as gym
@@ -281,6 +283,7 @@ def test_the_sky_image_reaches_the_actor_the_job_and_the_gymnasium_factory(tmp_p
     from tadpole.common.scoring import InProcessScorer
     from tadpole.job.argv import JobArgv
     from tadpole.job.plan import RunConfig, make_plan
+    from tadpole.job.report import opening
     from tadpole.server.mock import MockScorer
 
     path = tmp_path / "sky.png"
@@ -295,9 +298,15 @@ def test_the_sky_image_reaches_the_actor_the_job_and_the_gymnasium_factory(tmp_p
         assert np.abs(actor.envs[0].render()[:4].astype(int) - (255, 0, 255)).max() <= 2
     finally:
         actor._close_envs()
+    run = dataclasses.replace(cfg, output=str(tmp_path / "eps.msgpack"), episodes=1, max_steps=2)
+    capsys.readouterr()
+    assert process.Actor(run, scorer=InProcessScorer(MockScorer())).run() == 0
+    assert f"sky {described}, " in capsys.readouterr().out  # the actor's banner
 
     plan = make_plan(RunConfig(task="humanoid-walk", scorer="mock", sky=str(path)), cuda=False)
     assert plan.sky == described and dataclasses.asdict(plan)["sky"] == described  # run.json
+    opening(plan, tmp_path / "run", seed_steps=0)
+    assert f"sky: {described}\n" in capsys.readouterr().out  # tadpole run's banner
     argv = JobArgv(plan, tmp_path / "run").actor(0, "127.0.0.1:1", "127.0.0.1:2")
     assert argv[argv.index("--sky") + 1] == str(path.resolve())
     assert make_plan(RunConfig(task="humanoid-walk", scorer="mock"), cuda=False).sky == (
