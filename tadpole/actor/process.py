@@ -496,7 +496,7 @@ class Actor:
     def _report_eval(self, episodes: list[Episode], frames: list[np.ndarray]) -> None:
         """Says the eval round's ground-truth return and success; writes env 0's video."""
         gt = [ep.gt_return for ep in episodes]
-        success = sum(bool(ep.success.any()) for ep in episodes)
+        success = sum(bool(ep.success[-1:].any()) for ep in episodes)  # last step (authors)
         text = float(np.mean([ep.text_return for ep in episodes]))
         where = ""
         if frames and self.config.eval_dir:
