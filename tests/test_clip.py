@@ -138,3 +138,91 @@ def test_clip_through_grpc_and_http(serve, tiny_clip, clip_scorer, frames):
         r = httpx.post(f"http://127.0.0.1:{http.port}/v1/score", json=body, timeout=60)
         assert r.status_code == 200, r.text
         np.testing.assert_allclose(r.json()["rewards"], want.reward, rtol=1e-6)
+
+
+def test_the_gym_wrapper_gets_the_clip_reward_of_each_rendered_frame(serve, tiny_clip):
+    """`TadpoleReward` on a real MuJoCo env against a clip server: each step's reward is the
+    VLM-RM reward of the frame the env renders (no noise: seeds do not matter)."""
+    pytest.importorskip("gymnasium")
+    from tadpole.actor import rendering
+
+    rendering.ensure_gl_backend()
+    import gymnasium as gym
+
+    from tadpole.client import TadpoleReward
+
+    server = serve(scorer="clip", clip_model=tiny_clip, clip_baseline="a cart", device="cpu")
+    scorer = ClipScorer(tiny_clip, baseline="a cart", alpha=0.5, device="cpu")
+    env = TadpoleReward(
+        gym.make("InvertedPendulum-v5", render_mode="rgb_array", width=48, height=48),
+        "a pole upright",
+        RewardClient(f"127.0.0.1:{server.port}"),
+        seed=3,
+    )
+    try:
+        env.reset(seed=3)
+        for a in np.linspace(-0.2, 0.2, 4, dtype=np.float32):
+            _, reward, _, _, info = env.step(np.array([a]))
+            frame = env.render()
+            want = scorer.score([ScoreJob(frame[None], "a pole upright", np.zeros(1, np.uint64))])
+            assert reward == pytest.approx(float(want[0].reward[0]), abs=1e-6)
+            assert info["align"] == pytest.approx(float(want[0].align[0]), abs=1e-6)
+            assert info["rec"] == 0.0
+    finally:
+        env.close()
+
+
+def test_tadpole_run_scorer_clip_serves_the_clip_model(tmp_path, tiny_clip):
+    """`tadpole run --scorer clip --model DIR`: the reward servers run `--scorer clip
+    --clip-model DIR`; a missing CLIP folder is refused before anything starts."""
+    from tadpole.job.argv import JobArgv
+    from tadpole.job.plan import RunConfig, check_config, make_plan
+
+    plan = make_plan(RunConfig(scorer="clip", model=tiny_clip), cuda=False)
+    argv = JobArgv(plan, tmp_path).server(0, 1, str(tmp_path / "port"))
+    assert argv[argv.index("--scorer") + 1] == "clip"
+    assert argv[argv.index("--clip-model") + 1] == tiny_clip and "--model" not in argv
+    with pytest.raises(ModelNotFoundError, match="make-tiny-model DIR --clip"):
+        check_config(RunConfig(scorer="clip", model=str(tmp_path / "absent")))
+    with pytest.raises(ValueError, match="no --video counterpart"):
+        make_plan(RunConfig(scorer="clip", model=tiny_clip, video=True), cuda=False)
+
+
+@pytest.mark.slow  # a real `tadpole run` (server, learner, actor processes)
+@pytest.mark.timeout(900)
+def test_a_tadpole_run_on_the_clip_scorer_stores_the_clip_rewards(tmp_path, tiny_clip):
+    """A short real `tadpole run --scorer clip`: the first training episode's stored text
+    rewards are the tiny CLIP's VLM-RM rewards of its re-rendered frames (baseline "")."""
+    import os
+    import subprocess
+    import sys
+
+    from tadpole.actor.envs import make_env
+    from tadpole.job.plan import default_action_repeat
+    from tadpole.learner.episode_log import EpisodeLog
+
+    task, run_dir = "cartpole-swingup", tmp_path / "run"
+    argv = [sys.executable, "-m", "tadpole", "run", "--scorer", "clip", "--model", tiny_clip,
+            "--task", task, "--steps", "80", "--actors", "1", "--episode-steps", "40",
+            "--run-dir", str(run_dir), "--no-progress", "--set", "seed_steps=80",
+            "batch_size=32", "num_samples=64", "num_elites=8", "iterations=2",
+            "updates_per_step=0.25", "eval_freq=1000", "eval_episodes=1"]  # fmt: skip
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=800, env=env)
+    assert done.returncode == 0, done.stdout + done.stderr
+    episodes = [ep for ep in EpisodeLog(run_dir / "episodes.log", readonly=True) if not ep.eval]
+    first = next(ep for ep in episodes if ep.episode == 0)
+    sim = make_env(task, seed=first.seed, render_size=64, render_quality="fast",
+                   action_repeat=default_action_repeat(task))  # fmt: skip
+    sim.reset(seed=first.seed)
+    frames = []
+    for action in first.action:
+        sim.step(action)
+        frames.append(sim.render_views()[0])
+    sim.close()
+    scorer = ClipScorer(tiny_clip, device="cpu")  # the run's server: baseline "", alpha 0.5
+    job = ScoreJob(np.stack(frames), first.prompt, np.zeros(len(frames), np.uint64))
+    want = scorer.score([job])[0].reward
+    np.testing.assert_allclose(first.text_reward, want, rtol=1e-5, atol=1e-6)
+    other = ClipScorer(tiny_clip, baseline="a cart", device="cpu").score([job])[0].reward
+    assert np.abs(other - want).max() > 1e-4  # the check tells baselines apart

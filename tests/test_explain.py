@@ -259,3 +259,30 @@ def test_an_explain_request_over_the_message_limit_is_refused_by_grpc(serve, fra
         with pytest.raises(grpc.RpcError) as e:
             client.stub.Explain(_request(frames[:1]), timeout=30)
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+@pytest.mark.timeout(900)  # two processes that load a model, on a loaded machine
+@pytest.mark.parametrize("model", ["toy", "tiny"])
+def test_the_cli_explains_a_real_model_in_process(model, tiny_model, tmp_path):
+    """`tadpole explain --model DIR`: the toy model and a (tiny random) SD folder, not
+    synthetic, one strip per level at the model's resolution, each strip's cond and uncond
+    panels different pictures (the prompt changed the prediction)."""
+    import os
+
+    folder = TOY if model == "toy" else tiny_model
+    done = _explain_cli(str(_png(tmp_path)), "--prompt", "a pole pointing up", "--model", folder,
+                        "--device", "cpu", "--noise-levels", "300", "600", "--out",
+                        str(tmp_path / "out"), cwd=os.getcwd())  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "synthetic" not in done.stdout and "SYNTHETIC" not in done.stdout
+    lines = done.stdout.strip().splitlines()
+    assert [line.split("\t")[1] for line in lines] == ["t=300", "t=600"]
+    from tadpole.server.diffusion import DiffusionScorer
+
+    r = DiffusionScorer(folder, device="cpu").info.resolution
+    for name in ("frame-t300.png", "frame-t600.png"):
+        with Image.open(tmp_path / "out" / name) as im:
+            assert im.size == (5 * r, r + 14)  # one label band: not synthetic
+            panels = np.asarray(im.convert("RGB"))[14:].astype(float)
+        cond, uncond = panels[:, 2 * r : 3 * r], panels[:, 3 * r : 4 * r]
+        assert np.abs(cond - uncond).max() > 0  # the text conditioning changed the prediction
