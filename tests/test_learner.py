@@ -195,9 +195,26 @@ def test_reward_norm_rescales_text_rewards_with_run_statistics_saved_with_checkp
 
     ckpt = latest_checkpoint(server.learner.run_dir)
     assert ckpt is not None
-    assert json.loads((ckpt / "learner.json").read_text())["reward_stats"] == pytest.approx(stats)
-    again, _ = learner(train=False, reward_norm=norm)
-    assert again.learner.reward_stats.state() == pytest.approx(stats)
+    meta = json.loads((ckpt / "learner.json").read_text())
+    assert meta["reward_stats"] == pytest.approx(stats)
+    # Replaying the log would rebuild the same statistics: mark the checkpoint's copy, so the
+    # restart shows it read them from the checkpoint.
+    marked = {**stats, "count": stats["count"] + 100, "low": stats["low"] - 1.0,
+              "high": stats["high"] + 1.0, "m2": stats["m2"] * 3.0}  # fmt: skip
+    (ckpt / "learner.json").write_text(json.dumps({**meta, "reward_stats": marked}) + "\n")
+    again, again_stub = learner(train=False, reward_norm=norm)
+    assert again.learner.reward_stats.state() == pytest.approx(marked)
+    from tadpole.common.normalization import RewardStats
+
+    go_on = RewardStats.from_state(marked)  # the next episode is rescaled by them, updated
+    nxt = episode("a", 3)
+    put(again_stub, nxt)
+    go_on.update(nxt.text_reward)
+    replay = again.learner.replay
+    start, length = replay._live[replay.episodes_added - 1]  # the newest episode's slots
+    got = replay._reward[start : start + length].cpu().numpy()
+    want = go_on.apply(nxt.text_reward, norm) + (nxt.reward - nxt.text_reward)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
 def test_overrides_are_typed_and_checked():
