@@ -120,6 +120,7 @@ def test_serve_with_a_missing_model_says_so_once_and_how_to_get_it(tmp_path):
         "serve", "--scorer", "diffusion", "--model", "no/such-model", "--port", "0", cwd=tmp_path
     )
     assert out.returncode == 2
+    assert "listening" not in out.stdout + out.stderr  # refused before it says it listens
     assert out.stderr.count("model 'no/such-model' not found") == 1, out.stderr
     assert "hf download no/such-model" in out.stderr
     assert "Traceback" not in out.stderr

@@ -136,3 +136,64 @@ def test_the_plot_shows_success_only_where_the_task_reports_it(tmp_path, task, c
     )
     out = plot(tmp_path)
     assert out is not None and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- `--resume --steps`: the steps asked for, and notes that are true ------------------------
+
+NOTHING_TRAINED = "env steps end within random seeding (125 steps of random actions): nothing"
+
+
+def test_the_seeding_note_waits_on_a_resume_for_what_the_learner_holds(tmp_path, capsys):
+    """A new run within seeding is told at once; a resume only once its learner says it holds
+    no update (the slow test below: the same through real jobs)."""
+    from tadpole.job import report
+    from tadpole.job.plan import make_plan
+
+    plan = make_plan(RunConfig(scorer="mock", steps=800), cuda=False)
+    report.opening(plan, tmp_path / "r", seed_steps=1000)
+    assert "nothing is trained" in capsys.readouterr().out
+    plan.incarnation = 1  # resumed: not before the learner has told its updates
+    report.opening(plan, tmp_path / "r", seed_steps=1000)
+    assert "nothing is trained" not in capsys.readouterr().out
+    report.seeding_note(800, 1000, updates=106)  # the issue's run: 106 updates held
+    assert capsys.readouterr().out == ""
+    report.seeding_note(800, 1000, updates=0)
+    assert "800 env steps end within random seeding" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_resume_stops_at_the_steps_asked_and_says_only_what_is_true(tmp_path):
+    """Real `tadpole run` jobs (mock scorer), resumed as a user does: within seeding a resume
+    stops at its --steps (the issue's run went on to the seeding's end), and "nothing is
+    trained" is said only while the learner holds no update."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    run_dir = tmp_path / "r"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+    def job(*argv: str) -> tuple[str, tuple[int, int]]:
+        out = subprocess.run([sys.executable, "-m", "tadpole", "run", *argv, "--no-progress"],
+                             capture_output=True, text=True, env=env, cwd=tmp_path,
+                             timeout=900)  # fmt: skip
+        assert out.returncode == 0, out.stdout + out.stderr
+        meta = json.loads((run_dir / "checkpoint" / "learner.json").read_text())
+        return out.stdout, (meta["env_steps"], meta["updates"])
+
+    first = ["--scorer", "mock", "--steps", "50", "--actors", "1", "--episode-steps", "25",
+             "--run-dir", str(run_dir), "--set", *SMALL[1:], "seed_steps=125",
+             "eval_episodes=1"]  # fmt: skip
+    out, counts = job(*first)
+    assert counts == (50, 0) and out.count(NOTHING_TRAINED) == 1, out
+    out, counts = job("--resume", str(run_dir), "--steps", "100")
+    assert counts == (100, 0), out  # not on to the seeding's 125
+    assert out.count(NOTHING_TRAINED) == 1, out  # still true: no update yet
+    out, counts = job("--resume", str(run_dir), "--steps", "160")
+    assert counts == (160, 160) and NOTHING_TRAINED not in out, out
+    out, counts = job("--resume", str(run_dir), "--steps", "100")  # fewer than it holds
+    assert counts == (160, 160), out
+    assert "note: the run holds 160 env steps already and --steps is 100" in out, out
+    assert NOTHING_TRAINED not in out, out  # 160 updates: the issue's run said it here

@@ -38,7 +38,14 @@ def opening(plan: Plan, run_dir: Path, seed_steps: int) -> None:
         say(f"sky: {plan.sky}")
     if plan.preset == "cpu-small":
         say("TD-MPC preset cpu-small (a small CPU preset, not the paper's)")
-    if total <= seed_steps:
+    if not plan.incarnation:  # a resume says it once the learner tells what the run holds
+        seeding_note(total, seed_steps, updates=0)
+
+
+def seeding_note(total: int, seed_steps: int, updates: int) -> None:
+    """The note that `total` env steps train nothing, where that is true: they end within
+    random seeding and the learner holds no update (a resumed run may hold some)."""
+    if total <= seed_steps and updates == 0:
         say(f"note: {total} env steps end within random seeding ({seed_steps} steps of random "
             f"actions): nothing is trained; to learn, give --steps above {seed_steps} or "
             f"lower it with --set seed_steps=N")  # fmt: skip

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import sys
 import threading
 import time
@@ -57,7 +58,8 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
     (run_dir / "run.json").write_text(json.dumps(dataclasses.asdict(plan), indent=2) + "\n")
     cfg = saved_config(plan)
     total = int(cfg.steps or 0)  # make_plan / resume_plan set it
-    report.opening(plan, run_dir, int(tdmpc_config(cfg, plan.preset).seed_steps))
+    seed_steps = int(tdmpc_config(cfg, plan.preset).seed_steps)
+    report.opening(plan, run_dir, seed_steps)
     backend = backend if backend is not None else LocalBackend(plan, run_dir)
     for line in backend.describe():
         say(line)
@@ -68,9 +70,13 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
         backend.start(stop)
         watch = LearnerWatch(backend.learner_address)
         watch.poll()
-        if plan.incarnation and watch.steps >= total:
-            say(f"note: the run holds {watch.steps} env steps already and --steps is {total}: "
-                f"no more are collected; the learner finishes the updates it owes")  # fmt: skip
+        if plan.incarnation:  # what the resumed run holds, as its learner tells it
+            if watch.steps >= total:
+                say(f"note: the run holds {watch.steps} env steps already and --steps is "
+                    f"{total}: no more are collected; the learner finishes the updates it "
+                    f"owes")  # fmt: skip
+            updates = int(watch.info.updates) if watch.info is not None else 0
+            report.seeding_note(total, seed_steps, updates)
         views = len(cfg.cameras.split(",")) if cfg.cameras else 1
         progress = Progress(run_dir, total, watch.steps, views, cfg.progress)
         training = True
@@ -102,7 +108,9 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
             watch.close()
         codes = backend.stop()
         restore_signals()
-    bad = {name: c for name, c in codes.items() if c not in (0, None)}
+    # -SIGTERM: our stop reached a child before it set its handler (an actor stopped as it
+    # starts, on a resume that holds its steps already): it had done nothing to flush
+    bad = {name: c for name, c in codes.items() if c not in (0, None, -signal.SIGTERM)}
     if bad and code == 0:
         print(f"tadpole run: processes exited uncleanly: {bad}", file=sys.stderr)
         code = 1
