@@ -504,6 +504,7 @@ SESSION_CASES = [
     {"variant": "contrastive", "negative_prompt": "a dog sitting", "noise_samples": 2},
     {"variant": "rec", "alignment": "reset"},
     {"variant": "paper", "noise_samples": 3, "alignment": "reset"},
+    {"variant": "paper", "normalization": "symexp"},  # the pointwise f reaches every window
 ]
 
 

@@ -292,3 +292,29 @@ def test_reset_alignment_counts_steps_not_frames():
         agg.add_frame()
     with pytest.raises(ValueError, match="alignment must be one of reset, step"):
         SlidingWindowReward(2, 1, alignment="end")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("normalization", ["direct", "symexp"])
+def test_a_sessions_normalization_is_the_f_of_every_windows_terms(normalization):
+    """RewardParams.normalization in a video session: step t's reward is the mean over its
+    windows of f(w1 align) + f(w2 rec), f that normalisation's formula written out."""
+    f = {"direct": lambda x: x, "symexp": lambda x: np.sign(x) * np.expm1(np.abs(x))}
+    n, s, steps = 4, 2, 9
+    windows = authors_windows(steps, n, s)
+    rng = np.random.default_rng(11)
+    terms = {w: (rng.uniform(0, 1e-3, w[1] - w[0]), rng.normal(0, 1e-3, w[1] - w[0]))
+             for w in windows}  # fmt: skip
+    expect = []
+    for t in range(steps):
+        vals = [f[normalization](W1 * terms[w][0][t + 1 - w[0]])
+                + f[normalization](W2 * terms[w][1][t + 1 - w[0]])
+                for w in windows if w[0] <= t + 1 < w[1]]  # fmt: skip
+        expect.append(np.mean(vals))
+    agg = SlidingWindowReward(n, s, steps, w_align=W1, w_rec=W2, normalization=normalization)
+    for _ in range(steps + 1):
+        for w in agg.add_frame():
+            agg.add_terms(w, *terms[(w.start, w.stop)])
+    for w in agg.end():
+        agg.add_terms(w, *terms[(w.start, w.stop)])
+    np.testing.assert_allclose(agg.rewards(), expect, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(expect, authors_rewards(steps, n, s, terms))  # symlog's differ
