@@ -206,7 +206,7 @@ def test_a_tadpole_run_on_the_clip_scorer_stores_the_clip_rewards(tmp_path, tiny
             "--task", task, "--steps", "80", "--actors", "1", "--episode-steps", "40",
             "--run-dir", str(run_dir), "--no-progress", "--set", "seed_steps=80",
             "batch_size=32", "num_samples=64", "num_elites=8", "iterations=2",
-            "updates_per_step=0.25", "eval_freq=1000", "eval_episodes=1"]  # fmt: skip
+            "updates_per_step=0.25", "eval_freq=40", "eval_episodes=1"]  # fmt: skip
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     done = subprocess.run(argv, capture_output=True, text=True, timeout=800, env=env)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -226,3 +226,14 @@ def test_a_tadpole_run_on_the_clip_scorer_stores_the_clip_rewards(tmp_path, tiny
     np.testing.assert_allclose(first.text_reward, want, rtol=1e-5, atol=1e-6)
     other = ClipScorer(tiny_clip, baseline="a cart", device="cpu").score([job])[0].reward
     assert np.abs(other - want).max() > 1e-4  # the check tells baselines apart
+    # the run folder is a prompt lab source: its eval videos with their logged returns
+    from tadpole.prompts import load_source, main
+
+    logged = {f"{ep.actor_id}-episode{ep.episode:06d}": ep.gt_return for ep in
+              EpisodeLog(run_dir / "episodes.log", readonly=True) if ep.eval}  # fmt: skip
+    lab = load_source(str(run_dir))
+    assert lab and {e.name: e.gt_return for e in lab} == {e.name: logged[e.name] for e in lab}
+    out = tmp_path / "lab"
+    args = [str(run_dir), "--prompt", "a pole upright", "--scorer", "clip", "--model", tiny_clip]
+    assert main([*args, "--device", "cpu", "--out", str(out)]) == 0
+    assert (out / "prompts.csv").read_text().count("\n") == 2 and (out / "prompts.png").exists()
