@@ -281,7 +281,8 @@ def test_a_signal_stops_a_job_whose_lost_actors_wait_for_a_node(tmp_path, sig):
 @pytest.mark.timeout(1800)
 def test_ray_job_submit_runs_the_job_with_ray_auto(tmp_path):
     """The way Ray users launch work: `ray job submit -- tadpole run --ray auto ...`; the
-    driver runs under Ray's job server on the head, as the KubeRay RayJob runs it."""
+    driver runs under Ray's job server on the head, as the KubeRay RayJob runs it. The
+    evaluation's videos and every process's log are in the run folder."""
     run_dir = tmp_path / "run"
     with LocalRay(base_env=ENV) as local:
         local.start_node(2, {"gpu_node": 2}, head=True, dashboard=True)
@@ -299,6 +300,11 @@ def test_ray_job_submit_runs_the_job_with_ray_auto(tmp_path):
     final = [ep for ep in episodes(run_dir) if ep.actor_id == f"eval.r{plan['incarnation']}"]
     assert len(final) == plan["eval_episodes"], final
     assert (run_dir / "checkpoint").exists() and (run_dir / "plot.png").exists()
+    # the final evaluation's video lands in the run folder, as does each process's log
+    videos = list((run_dir / "videos").glob(f"eval.r{plan['incarnation']}-episode*.mp4"))
+    assert videos and all(v.stat().st_size > 1000 for v in videos), sorted(run_dir.rglob("*"))
+    logs = {p.stem for p in (run_dir / "logs").glob("*.log")}
+    assert {"reward-0", "learner", "actor-0", "actor-1", final[0].actor_id} <= logs, logs
 
 
 # --- isolation: the bench and this fixture leave a user's own Ray alone ------------------------
