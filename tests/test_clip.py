@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from tadpole.client import RewardClient
+from tadpole.protos import reward_pb2
 from tadpole.server.clip import ClipScorer, make_tiny_clip, vlmrm_reward
 from tadpole.server.models import ModelNotFoundError
 from tadpole.server.scorer import ScoreJob
@@ -116,7 +117,12 @@ def test_clip_through_grpc_and_http(serve, tiny_clip, clip_scorer, frames):
     from tadpole.server.http import HttpServer, create_app
 
     server = serve(
-        scorer="clip", clip_model=tiny_clip, clip_baseline="a cart", clip_alpha=0.5, device="cpu"
+        scorer="clip",
+        clip_model=tiny_clip,
+        clip_baseline="a cart",
+        clip_alpha=0.5,
+        device="cpu",
+        max_message_mb=1.0,
     )
     want = clip_scorer.score([ScoreJob(frames, "a pole upright", np.zeros(8, np.uint64))])[0]
     with RewardClient(f"127.0.0.1:{server.port}") as client:
@@ -128,6 +134,13 @@ def test_clip_through_grpc_and_http(serve, tiny_clip, clip_scorer, frames):
             client.score(frames, "x" * 400)  # over CLIP's 77 tokens: refused, never cut
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
         assert "tokens" in e.value.details()
+        big = np.zeros((1, 1024, 1024, 3), np.uint8)  # 3 MiB: over the 1 MiB message limit
+        with pytest.raises(grpc.RpcError) as e:
+            client.stub.Score(
+                reward_pb2.ScoreRequest(prompt="p", frames=big.tobytes(), shape=list(big.shape)),
+                timeout=60,
+            )
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     app = create_app(lambda: server.core)
     with HttpServer(app) as http:
         body = {
@@ -135,9 +148,15 @@ def test_clip_through_grpc_and_http(serve, tiny_clip, clip_scorer, frames):
             "frames": base64.b64encode(frames.tobytes()).decode(),
             "shape": list(frames.shape),
         }
-        r = httpx.post(f"http://127.0.0.1:{http.port}/v1/score", json=body, timeout=60)
+        url = f"http://127.0.0.1:{http.port}/v1/score"
+        r = httpx.post(url, json=body, timeout=60)
         assert r.status_code == 200, r.text
         np.testing.assert_allclose(r.json()["rewards"], want.reward, rtol=1e-6)
+        long = httpx.post(url, json={**body, "prompt": "x" * 400}, timeout=60)
+        assert long.status_code == 422 and "tokens" in long.json()["detail"]
+        frames_b64 = base64.b64encode(big.tobytes()).decode()
+        oversized = {**body, "frames": frames_b64, "shape": list(big.shape)}
+        assert httpx.post(url, json=oversized, timeout=60).status_code == 413
 
 
 def test_the_gym_wrapper_gets_the_clip_reward_of_each_rendered_frame(serve, tiny_clip):
