@@ -317,3 +317,40 @@ def test_seeds_are_derived_in_one_module_only() -> None:
         seeds.session_timestep_seed(1),
     }
     assert len(tags) == 8 and all(0 <= s < 2**63 for s in tags)  # kinds never collide
+
+
+def test_the_video_actor_sends_one_t_per_episode_and_per_window_with_noise_level_frame(
+    serve, tmp_path
+) -> None:
+    """A `--video` actor over real gRPC: by default its episodes' rewards are ScoreClip's with
+    one t per episode; `--noise-level frame` gives ScoreClip's with t per window."""
+    from tadpole.actor.envs import make_env
+    from tadpole.common.seeds import video_seed
+    from tadpole.video_client import score_clip
+
+    server = serve(scorer="mock", video_scorer="mock")
+    address = f"127.0.0.1:{server.port}"
+    for level, session_level, other in (("episode", "episode", "window"),
+                                        ("frame", "window", "episode")):  # fmt: skip
+        video = dict(video=True, video_window=4, video_stride=2, num_envs=1, episodes=2)
+        episodes = _run_actor(tmp_path, None, reward_server=address, noise_level=level, **video)
+        assert len(episodes) == 2
+        for ep in episodes:
+            env = make_env("cartpole-swingup", seed=0, render_size=32, render_quality="fast")
+            try:
+                env.reset(seed=ep.seed)
+                frames = [env.render()]
+                for action in ep.action:
+                    env.step(action)
+                    frames.append(env.render())
+            finally:
+                env.close()
+            seed = video_seed(3, "actor-0", ep.episode)
+
+            def clip(noise_level: str, ep=ep, frames=frames, seed=seed) -> np.ndarray:
+                return np.asarray(score_clip(address, np.stack(frames), ep.prompt, 4, 2,
+                                             seed=seed, alignment="reset",
+                                             noise_level=noise_level).rewards)  # fmt: skip
+
+            np.testing.assert_allclose(ep.text_reward, clip(session_level), rtol=1e-6)
+            assert not np.allclose(ep.text_reward, clip(other), rtol=1e-6)
