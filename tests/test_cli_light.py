@@ -79,6 +79,7 @@ def test_a_bad_flag_is_refused_without_importing_the_heavy_module():
     [
         (["serve", "--port", "0"], "server"),
         (["learn", "--run-dir", "unused"], "server"),
+        (["run", "--scorer", "mock"], "sim"),
     ],
 )
 def test_a_command_whose_extra_is_missing_says_which_to_install(argv, extra, tmp_path):

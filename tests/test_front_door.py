@@ -238,3 +238,34 @@ def test_score_with_the_toy_model_notes_an_unseen_word_and_scores_contrastively(
     assert right.returncode == 0 and right.stderr == "", right.stderr
     assert right.stdout.startswith("frame.png\treward=")
     assert right.stdout != paper.stdout  # the default is the contrastive reward, not the paper's
+
+
+BLOCK_AND_RUN = """
+import sys
+class Blocker:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == {module!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}} (blocked)", name=name)
+sys.meta_path.insert(0, Blocker())
+from tadpole.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("module", ["matplotlib", "tqdm"])
+def test_run_without_the_learn_extra_says_so_before_it_starts(module, tmp_path):
+    """The run's plot (matplotlib) and bar (tqdm) are asked for before any process starts,
+    not after the training (where the plot once failed, the job done)."""
+    out = subprocess.run(
+        [sys.executable, "-c", BLOCK_AND_RUN.format(module=module), "run", "--scorer", "mock"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=240,
+    )
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert one_line(out) == (
+        f"tadpole run: needs the 'learn' extra ({module} is not installed): "
+        "pip install 'tadpole-rl[learn]' (from a clone: pip install '.[learn]')"
+    )
+    assert out.stdout == "" and list(tmp_path.iterdir()) == []

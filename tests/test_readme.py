@@ -273,3 +273,13 @@ def test_the_batch_invariant_cost_is_one_figure_everywhere():
     for name, text in sources.items():
         text = " ".join(text.split())
         assert re.search(r"3\.1x (s/frame )?in float32 and 5\.3x in bfloat16", text), name
+
+
+def test_the_readme_goes_install_commands_endpoint_job_docker_ray():
+    """A newcomer's order: install; the two commands; calling the endpoint from your own code;
+    the main job; Docker; Ray."""
+    headings = re.findall(r"^## (.+)$", README.read_text(), re.M)
+    order = ["Install", "Two commands", "Calling the reward endpoint", "The main job", "Docker",
+             "On a cluster"]  # fmt: skip
+    found = [next(i for i, h in enumerate(headings) if h.startswith(o)) for o in order]
+    assert found == sorted(found), headings

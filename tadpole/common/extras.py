@@ -7,6 +7,9 @@ of these modules into `MissingExtra`, a ModuleNotFoundError whose message is the
 
 from __future__ import annotations
 
+import importlib.util
+from collections.abc import Iterable
+
 EXTRAS: dict[str, str] = {
     "torch": "server",
     "diffusers": "server",
@@ -51,3 +54,15 @@ def require(error: ModuleNotFoundError, what: str, extra: str | None = None) -> 
     if line is None:
         raise error
     return MissingExtra(line, name=error.name)
+
+
+def check_installed(modules: Iterable[str], what: str) -> None:
+    """MissingExtra (the hint) for the first of `modules` that is not installed: a command
+    says so before it starts, not when it first needs one."""
+    for module in modules:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):  # a module whose import is refused
+            found = False
+        if not found:
+            raise MissingExtra(hint(module, None, what) or f"{what}: needs {module}", name=module)

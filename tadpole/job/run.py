@@ -33,6 +33,7 @@ import threading
 import time
 from pathlib import Path
 
+from tadpole.common.extras import check_installed
 from tadpole.common.signals import stop_on_signals, wait_stopped
 from tadpole.config import parse
 from tadpole.job import report
@@ -121,6 +122,7 @@ def execute(plan: Plan, run_dir: Path, backend: Backend | None = None) -> int:
 def main(argv: list[str] | None = None) -> int:
     argv = list(argv if argv is not None else sys.argv[1:])
     config = parse(RunConfig, argv, prog="tadpole run")
+    check_installed(("matplotlib", "tqdm"), "tadpole run")  # the end's plot, the bar: say it now
     try:  # nothing has started and no run folder exists yet
         plan, run_dir, backend = prepare(config, argv)
     except (ValueError, FileNotFoundError) as e:  # FileNotFoundError: ModelNotFoundError
