@@ -189,6 +189,46 @@ def test_rllib_env_creator_refuses_a_bad_env_config_in_one_line(config, message)
         env_creator(config)
 
 
+@pytest.mark.slow  # a Ray head and one remote EnvRunner process
+@pytest.mark.skipif(not HAS_RAY, reason="needs the rllib extra")
+@pytest.mark.timeout(900)
+def test_rllib_trains_with_a_remote_env_runner_that_makes_one_request_per_step(scored):
+    """PPO with one remote EnvRunner (its own process, its own client): each step of its two
+    sub-envs is ONE request to the server (the README's example runs the local EnvRunner)."""
+    import ray
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    from tadpole.integrations.rllib import register
+
+    scorer, _, address = scored
+    env_config = {"env": "InvertedPendulum-v5", "env_kwargs": {"width": SIDE, "height": SIDE},
+                  "prompt": PROMPT, "reward_server": address}  # fmt: skip
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        config = (
+            PPOConfig()
+            .environment(register(), env_config=env_config)
+            .env_runners(
+                num_env_runners=1,
+                num_envs_per_env_runner=2,
+                gym_env_vectorize_mode="vector_entry_point",
+            )  # fmt: skip
+            .training(train_batch_size_per_learner=64, minibatch_size=32, num_epochs=1)
+            .debugging(seed=0)
+        )
+        algo = config.build_algo()
+        try:
+            runners = algo.train()["env_runners"]
+        finally:
+            algo.stop()
+    finally:
+        ray.shutdown()
+    assert int(runners["num_env_steps_sampled_lifetime"]) >= 64
+    # one request per step for both sub-envs (a sub-env's NEXT_STEP reset step is not scored)
+    assert set(scorer.shapes) <= {(2, SIDE, SIDE, 3), (1, SIDE, SIDE, 3)}, scorer.shapes
+    assert scorer.shapes.count((2, SIDE, SIDE, 3)) > scorer.shapes.count((1, SIDE, SIDE, 3))
+
+
 # --- registered Gymnasium ids ---------------------------------------------------------------
 
 
