@@ -63,17 +63,23 @@ def _ops() -> dict[str, tuple[torch.nn.Module, tuple[int, ...]]]:
     }
 
 
+@pytest.mark.parametrize("samples", [1, 2, 4], ids=lambda n: f"{n}-per-call")
 @pytest.mark.parametrize("group_norm_as_is", [None, False], ids=["cpu-default", "wrapped"])
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("name", list(_ops()))
-def test_each_op_at_sd_widths_is_batch_invariant_and_still_the_op(name, dtype, group_norm_as_is):
-    """Wrapped (off the CPU) or, for GroupNorm on the CPU, as is: bitwise alone and in a batch."""
+def test_each_op_at_sd_widths_is_batch_invariant_and_still_the_op(
+    name, dtype, group_norm_as_is, samples
+):
+    """Wrapped (off the CPU) or, for GroupNorm on the CPU, as is: bitwise alone and in a batch
+    (a batch of 4 is 1, 2 or 4 calls of `samples` samples; alone is 1 padded call)."""
     plain, shape = _ops()[name]
     plain = plain.to(dtype).eval()
     x = torch.randn(shape, generator=torch.Generator().manual_seed(1)).to(dtype)
     with torch.inference_mode():
         reference = plain(x)
-    invariant = make_batch_invariant(plain, group_norm_as_is=group_norm_as_is)
+    invariant = make_batch_invariant(
+        plain, samples_per_call=samples, group_norm_as_is=group_norm_as_is
+    )
     wrapped = BatchInvariantLinear | BatchInvariantConv2d | BatchInvariantGroupNorm
     row_wise = isinstance(plain, torch.nn.GroupNorm) and group_norm_as_is is None
     assert type(invariant) is torch.nn.GroupNorm if row_wise else isinstance(invariant, wrapped)
@@ -109,6 +115,22 @@ def test_attention_at_sd_widths_is_batch_invariant_and_still_attention(dtype, wi
                 together = attn(x[:n], encoder_hidden_states=part)
                 torch.testing.assert_close(alone, together[:1], atol=0, rtol=0)
         torch.testing.assert_close(together, reference)
+
+
+@pytest.mark.parametrize("samples", [2, 4])
+def test_a_channels_last_conv_input_gives_a_frame_the_same_bits_alone_and_in_a_batch(samples):
+    """A VAE's mid-block hands its convolution a channels-last tensor; a padded piece (the
+    zeros are contiguous) must not switch that frame to another kernel than a full piece."""
+    torch.manual_seed(0)
+    conv = make_batch_invariant(
+        torch.nn.Conv2d(256, 256, 3, padding=1).eval(), samples_per_call=samples
+    )
+    x = torch.randn(5, 256, 8, 8, generator=torch.Generator().manual_seed(1))
+    x = x.to(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        alone, in_batch = conv(x[:1]), conv(x)
+        torch.testing.assert_close(alone, in_batch[:1], atol=0, rtol=0)
+        torch.testing.assert_close(conv(x[samples:]), in_batch[samples:], atol=0, rtol=0)
 
 
 def test_make_batch_invariant_twice_wraps_attention_once():

@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     import torch
 
-    from tadpole.server.invariant import make_batch_invariant
+    from tadpole.server.invariant import FRAMES_PER_CALL, make_batch_invariant
 
     if a.device.startswith("cuda") and not torch.cuda.is_available():
         print("gpu-unet: no CUDA device here; run it on a GPU machine (or --tiny --device cpu)")
@@ -124,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     for dtype_name in a.dtypes:
         dtype = getattr(torch, dtype_name)
         plain = copy.deepcopy(base).to(device, dtype)
-        unets = {"off": plain, "on": make_batch_invariant(copy.deepcopy(base).to(device, dtype))}
+        on = copy.deepcopy(base).to(device, dtype)  # as the scorer runs it: cond + uncond
+        unets = {"off": plain, "on": make_batch_invariant(on, samples_per_call=2 * FRAMES_PER_CALL)}
         for b in a.batches:
             x = torch.randn(2 * b, 4, side, side, device=device, dtype=dtype)
             t = torch.full((2 * b,), 450, device=device)

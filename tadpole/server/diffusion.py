@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from tadpole.server.explain import attach_explanations, explain_draws, predicted_x0
-from tadpole.server.invariant import make_batch_invariant
+from tadpole.server.invariant import FRAMES_PER_CALL, make_batch_invariant
 from tadpole.server.model_parts import (
     ModelSpec,
     PixelUnshuffleLatents,
@@ -113,8 +113,8 @@ class FrozenDiffusion:
 
     def _make_batch_invariant(self) -> None:
         """Switch the modules to batch-invariant CPU execution (`tadpole.server.invariant`)."""
-        make_batch_invariant(self.unet)
-        make_batch_invariant(self.vae)
+        make_batch_invariant(self.unet, samples_per_call=2 * FRAMES_PER_CALL)  # cond + uncond
+        make_batch_invariant(self.vae, samples_per_call=FRAMES_PER_CALL)
 
     def _assemble(
         self,

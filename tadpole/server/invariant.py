@@ -13,13 +13,19 @@ So every op whose kernel sees the batch runs on pieces of ONE fixed shape, whate
   modules' (B h w, n, K)): its rows in GEMMs of exactly `LINEAR_ROWS` rows, the last padded
   with zero rows. A row's result in a fixed-shape GEMM does not depend on its position or on
   the other rows (checked by `tests/test_invariance.py`).
-- `Conv2d`: one sample at a time (its reductions never cross samples).
+- `Conv2d`: pieces of exactly `samples_per_call` samples (the last padded with zero samples),
+  contiguous: a piece of one shape and layout gets one kernel, and a sample's result in it
+  depends on neither its position nor its company (its reductions never cross samples). The
+  scorer gives the UNet `2 * FRAMES_PER_CALL` (a frame is a conditional and an unconditional
+  sample) and the VAE `FRAMES_PER_CALL`, so a pair of frames runs unpadded and a lone frame
+  pays for one padded frame.
 - `GroupNorm`: one sample at a time off the CPU. On a CPU, as is: its kernel computes each
   (sample, group) alone, the same in any batch (checked at SD's widths, fp32 and bf16), and
   running it a sample at a time cost about a fifth of the toy model's time at batch 2.
-- attention (SDPA and its projections): `ATTENTION_TOKENS` query tokens' worth of batch
-  entries per call, padded with zero entries: one spatial sample at SD's sizes, many
-  temporal entries (n frames each) in the motion modules. (Plain SDPA passes the op-level
+- attention (SDPA and its projections): spatial attention in pieces of `samples_per_call`
+  entries, as the convolutions; the motion modules' temporal attention (entries are pixels, n
+  frames each) in pieces of `ATTENTION_TOKENS` query tokens' worth of entries; each padded
+  with zero entries. (Plain SDPA passes the op-level
   check on this CPU but not the real-width model end to end, so it stays chunked.)
 - `LayerNorm`, elementwise ops, softmax: row-wise kernels, no reduction across rows; as is.
 
@@ -38,6 +44,9 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+
+FRAMES_PER_CALL = 2
+"""Frames' worth of samples per Conv2d or spatial attention call: a pair runs unpadded."""
 
 LINEAR_ROWS = 64
 """Rows per GEMM call of a batch-invariant Linear: every call has exactly this many."""
@@ -82,12 +91,17 @@ class BatchInvariantLinear(torch.nn.Linear):
 
 
 class BatchInvariantConv2d(torch.nn.Conv2d):
-    """Conv2d run one sample at a time, so the kernel always sees N = 1."""
+    """Conv2d run on exactly `samples_per_call` samples a call (the last call zero-padded)."""
+
+    samples_per_call = 1
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:
         if input.dim() != 4:  # unbatched (C, H, W): nothing to be invariant to
             return super().forward(input)
-        return in_fixed_chunks(super().forward, 1, input)
+        # One memory layout too: a channels-last piece would get another kernel than a
+        # contiguous one, and zero padding (contiguous) would change which a frame gets.
+        conv = super().forward
+        return in_fixed_chunks(lambda x: conv(x.contiguous()), self.samples_per_call, input)
 
 
 class BatchInvariantGroupNorm(torch.nn.GroupNorm):
@@ -105,8 +119,9 @@ class BatchInvariantAttnProcessor:
     entries (the last chunk padded with zeros), whatever the batch size.
     """
 
-    def __init__(self, inner: Any):
+    def __init__(self, inner: Any, entries_per_call: int | None = None):
         self.inner = inner
+        self.entries_per_call = entries_per_call
 
     def __call__(
         self,
@@ -122,7 +137,7 @@ class BatchInvariantAttnProcessor:
         n = hidden_states.shape[0]
         channels = hidden_states.shape[-1 if hidden_states.dim() == 3 else 1]  # (B, L, C) or 4-D
         tokens = hidden_states[0].numel() // channels  # query tokens per entry
-        per_call = max(1, -(-ATTENTION_TOKENS // max(1, tokens)))
+        per_call = self.entries_per_call or max(1, -(-ATTENTION_TOKENS // max(1, tokens)))
         batched_mask = attention_mask is not None and attention_mask.shape[0] == n
 
         def call(
@@ -145,7 +160,9 @@ class BatchInvariantAttnProcessor:
         return in_fixed_chunks(call, per_call, hidden_states, encoder_hidden_states, mask, temb)
 
 
-def make_batch_invariant(model: torch.nn.Module, *, group_norm_as_is: bool | None = None):
+def make_batch_invariant(
+    model: torch.nn.Module, *, samples_per_call: int = 1, group_norm_as_is: bool | None = None
+):
     """Switch a diffusers model, in place, to batch-invariant execution (see the module doc).
 
     `group_norm_as_is` leaves GroupNorm as it is: the CPU kernel computes each (sample, group)
@@ -158,13 +175,16 @@ def make_batch_invariant(model: torch.nn.Module, *, group_norm_as_is: bool | Non
     if group_norm_as_is is None:
         first = next(model.parameters(), None)
         group_norm_as_is = first is None or first.device.type == "cpu"
-    for m in model.modules():
+    for name, m in model.named_modules():
         if type(m) is torch.nn.GroupNorm and not group_norm_as_is:
             m.__class__ = BatchInvariantGroupNorm
         elif type(m) is torch.nn.Linear:
             m.__class__ = BatchInvariantLinear
         elif type(m) is torch.nn.Conv2d:
             m.__class__ = BatchInvariantConv2d
+            m.samples_per_call = samples_per_call  # type: ignore[assignment]
         elif isinstance(m, Attention) and not isinstance(m.processor, BatchInvariantAttnProcessor):
-            m.set_processor(BatchInvariantAttnProcessor(m.processor))  # type: ignore[arg-type]
+            temporal = "motion_modules" in name  # entries are pixels, n frames each
+            entries = None if temporal else samples_per_call
+            m.set_processor(BatchInvariantAttnProcessor(m.processor, entries))  # type: ignore[arg-type]
     return model
