@@ -16,6 +16,7 @@ from tadpole.job.plan import (
     actor_episode_steps,
     default_action_repeat,
     saved_config,
+    server_normalization,
 )
 
 
@@ -51,6 +52,13 @@ class JobArgv:
             argv += ["--variant", p.variant]
         if p.negative_prompt:
             argv += ["--negative-prompt", p.negative_prompt]
+        normalization = server_normalization(c, p.scorer)
+        if normalization:
+            argv += ["--normalization", normalization]
+        if c.clip_baseline is not None:
+            argv += ["--clip-baseline", c.clip_baseline]
+        if c.clip_alpha is not None:
+            argv += ["--clip-alpha", repr(c.clip_alpha)]
         return argv
 
     def learner(self, port: int, port_file: str) -> list[str]:
@@ -68,6 +76,8 @@ class JobArgv:
         argv += ["--set", *c.set, f"train_steps={c.steps}"]
         if p.prompt:
             argv += ["--prompt", p.prompt]
+        if c.reward_norm != "none":
+            argv += ["--reward-norm", c.reward_norm]
         return argv
 
     def actor_id(self, i: int) -> str:

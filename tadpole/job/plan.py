@@ -60,6 +60,29 @@ class RunConfig:
     negative_prompt: str | None = field(
         default=None, metadata={"help": "negative prompt for the contrastive variant"}
     )
+    normalization: Literal["symlog", "direct", "symexp"] | None = field(
+        default=None,
+        metadata={
+            "help": "the reward server's pointwise normalisation f (see tadpole serve; unset: "
+            "the server's, or direct with --reward-norm minmax|standardize)"
+        },
+    )
+    reward_norm: Literal["none", "minmax", "standardize"] = field(
+        default="none",
+        metadata={
+            "help": "the learner's empirical normalisation of the text reward over the run's "
+            "statistics (see tadpole learn): acts on the direct-scaled reward, so the server "
+            "is asked for normalization direct"
+        },
+    )
+    clip_baseline: str | None = field(
+        default=None,
+        metadata={"help": "with --scorer clip: VLM-RM's baseline prompt (unset: the server's)"},
+    )
+    clip_alpha: float | None = field(
+        default=None,
+        metadata={"help": "with --scorer clip: VLM-RM's alpha in [0, 1] (unset: the server's)"},
+    )
     actors: int = field(default=2, metadata={"help": "actor processes"})
     envs_per_actor: int = field(default=1, metadata={"help": "envs stepped in lockstep per actor"})
     reward_replicas: int = field(
@@ -322,6 +345,7 @@ def check_config(config: RunConfig) -> None:
         toy = packaged(config.model) in (None, str(TOY_MODEL)) and cartpole
         if not toy or config.scorer == "mock":
             raise ValueError("--variant contrastive needs --negative-prompt (what to avoid)")
+    check_reward_flags(config)
     if config.explain_videos and (config.video or config.scorer == "clip"):
         why = "--video" if config.video else "--scorer clip"
         raise ValueError(f"--explain-videos explains diffusion image rewards: not with {why}")
@@ -333,6 +357,28 @@ def check_config(config: RunConfig) -> None:
         from tadpole.server.models import resolve_model_dir
 
         resolve_model_dir(config.model)  # ModelNotFoundError (a FileNotFoundError), one line
+
+
+def check_reward_flags(c: RunConfig) -> None:
+    """Refuse a contradictory normalisation pair, or a clip flag without --scorer clip."""
+    if c.reward_norm != "none" and c.normalization not in (None, "direct"):
+        raise ValueError(f"--reward-norm {c.reward_norm} rescales the direct-scaled reward: not "
+                         f"with --normalization {c.normalization} (leave it unset)")  # fmt: skip
+    given = [f"--clip-{k}" for k in ("baseline", "alpha") if getattr(c, f"clip_{k}") is not None]
+    if given and c.scorer != "clip":
+        raise ValueError(f"{given[0]} is VLM-RM's, for --scorer clip (not --scorer {c.scorer})")
+    if c.normalization is not None and c.scorer == "clip":
+        raise ValueError("--normalization is the diffusion reward's: VLM-RM's (clip) has none")
+    if c.clip_alpha is not None and not 0.0 <= c.clip_alpha <= 1.0:
+        raise ValueError(f"--clip-alpha {c.clip_alpha:g}: must be in [0, 1]")
+
+
+def server_normalization(c: RunConfig, scorer: str) -> str | None:
+    """The server's --normalization: the one asked for, else direct under --reward-norm (the
+    empirical normalisations act on the direct-scaled reward); None: the server's default."""
+    if c.normalization or c.reward_norm == "none" or scorer == "clip":
+        return c.normalization
+    return "direct"
 
 
 def make_plan(config: RunConfig, cuda: bool | None = None) -> Plan:
@@ -432,6 +478,10 @@ FIXED = {
     "noise_level": "the run's reward draws its noise levels this way",
     "noise_range": "the run's reward draws its noise levels from this range",
     "sky": "the run's reward is scored on frames with this sky",
+    "normalization": "the run's reward is normalised this way",
+    "reward_norm": "the run's running reward statistics are of this normalisation",
+    "clip_baseline": "the run's reward is against this baseline prompt",
+    "clip_alpha": "the run's reward is projected with this alpha",
     "render_size": "the run's reward is scored on frames of this size",
     "render_quality": "the run's reward is scored on frames of this quality",
     "run_dir": "--resume names the run folder",
