@@ -17,6 +17,7 @@ import termios
 import threading
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ from tadpole.job import report
 from tadpole.job import run as job_run
 from tadpole.job.backend import Interrupted
 from tadpole.job.local import ChildFailed, LocalBackend
-from tadpole.job.plan import MAX_RESTARTS, RunConfig, make_plan, resume_plan
+from tadpole.job.plan import MAX_RESTARTS, Plan, RunConfig, make_plan, resume_plan
 from tadpole.job.progress import Progress, terminal_columns
 from tadpole.learner import budget
 
@@ -202,6 +203,8 @@ def test_resume_takes_steps_in_either_form_and_keeps_them_when_not_given(steps, 
         (["--video"], "--video cannot change on resume"),
         (["--actors", "0"], "--actors 0: must be at least 1"),
         (["--set", "no_such_key=1"], "TDMPCConfig fields"),
+        (["--reward-norm", "minmax"], "--reward-norm cannot change on resume"),
+        (["--normalization", "symexp"], "--normalization cannot change on resume"),
     ],
 )
 def test_resume_refuses_what_cannot_change_in_one_line_and_writes_nothing(
@@ -214,6 +217,68 @@ def test_resume_refuses_what_cannot_change_in_one_line_and_writes_nothing(
     assert out == "" and err.count("\n") == 1 and reason in err, err
     assert (run_dir / "run.json").read_text() == before
     assert sorted(p.name for p in run_dir.iterdir()) == ["run.json"]
+
+
+def children_configs(flags: list[str], tmp_path: Path) -> tuple[Any, Any]:
+    """The reward server's and the learner's configs, each parsed by its own command's parser
+    from the argv that `tadpole run FLAGS` gives it: JobArgv, one for the local and the Ray
+    backend, over the plan as run.json holds it (what resume and a restart read)."""
+    from tadpole.common.serve_config import ServeConfig
+    from tadpole.config import parse
+    from tadpole.job.argv import JobArgv
+    from tadpole.learner.config import LearnConfig
+
+    plan = make_plan(parse(RunConfig, flags, prog="tadpole run"), cuda=False)
+    plan = Plan(**json.loads(json.dumps(dataclasses.asdict(plan))))
+    argv = JobArgv(plan, tmp_path)
+    server, learner = argv.server(0, 1, "-"), argv.learner(2, "-")
+    serve = parse(ServeConfig, server[server.index("serve") + 1 :], prog="tadpole serve")
+    at = learner.index("tadpole.learner.process") + 1
+    return serve, parse(LearnConfig, learner[at:], prog="tadpole learn")
+
+
+@pytest.mark.parametrize(
+    ("flags", "normalization", "reward_norm"),
+    [
+        ([], "symlog", "none"),  # the server's and the learner's own defaults
+        (["--reward-norm", "minmax"], "direct", "minmax"),  # one flag: the server asked direct
+        (["--reward-norm", "standardize", "--normalization", "direct"], "direct", "standardize"),
+        (["--normalization", "symexp"], "symexp", "none"),
+        (["--normalization", "direct", "--video"], "direct", "none"),  # video windows too
+    ],
+)
+def test_run_passes_the_normalisation_ablation_to_the_server_and_the_learner(
+    flags, normalization, reward_norm, tmp_path
+):
+    serve, learn = children_configs(["--scorer", "mock", *flags], tmp_path)
+    assert (serve.normalization, learn.reward_norm) == (normalization, reward_norm)
+    assert serve.defaults.normalization == serve.video_defaults.normalization == normalization
+
+
+@pytest.mark.parametrize(
+    ("flags", "reason"),
+    [
+        (["--reward-norm", "minmax", "--normalization", "symlog"],
+         "--reward-norm minmax rescales the direct-scaled reward: not with --normalization "
+         "symlog"),
+        (["--reward-norm", "bogus"], "invalid choice: 'bogus'"),
+        (["--normalization", "minmax"], "invalid choice: 'minmax'"),
+        (["--clip-alpha", "0.25"], "--clip-alpha is VLM-RM's, for --scorer clip"),
+        (["--clip-baseline", "a cart"], "--clip-baseline is VLM-RM's, for --scorer clip"),
+    ],
+)  # fmt: skip
+def test_a_bad_reward_flag_is_refused_in_one_line_and_leaves_no_run_folder(
+    flags, reason, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.chdir(tmp_path)
+    try:
+        code = job_run.main(["--scorer", "mock", *flags])
+    except SystemExit as e:  # the parser's refusal of a value outside the choices
+        code = e.code
+    assert code == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1 and reason in err, err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_the_final_evaluation_takes_its_episode_count_from_the_plan(tmp_path):
