@@ -207,11 +207,46 @@ def test_tadpole_run_scorer_clip_serves_the_clip_model(tmp_path, tiny_clip):
         make_plan(RunConfig(scorer="clip", model=tiny_clip, video=True), cuda=False)
 
 
+def test_tadpole_run_passes_vlmrms_baseline_and_alpha_to_the_clip_server(tmp_path, tiny_clip):
+    """`tadpole run --scorer clip --clip-baseline TEXT --clip-alpha A`: serve's own parser reads
+    them from the server's argv (JobArgv: the local and the Ray backend), with the run.json
+    round trip; unset, the server keeps its defaults; a bad alpha or a pointwise normalisation
+    (VLM-RM's reward has none) is refused in one line."""
+    import dataclasses
+    import json
+
+    from tadpole.common.serve_config import ServeConfig
+    from tadpole.config import parse
+    from tadpole.job.argv import JobArgv
+    from tadpole.job.plan import Plan, RunConfig, check_config, make_plan
+
+    def served(*flags: str) -> ServeConfig:
+        config = parse(RunConfig, ["--scorer", "clip", "--model", tiny_clip, *flags], prog="run")
+        check_config(config)
+        plan = make_plan(config, cuda=False)
+        plan = Plan(**json.loads(json.dumps(dataclasses.asdict(plan))))
+        argv = JobArgv(plan, tmp_path).server(0, 1, "-")
+        return parse(ServeConfig, argv[argv.index("serve") + 1 :], prog="tadpole serve")
+
+    serve = served("--clip-baseline", "a cart", "--clip-alpha", "0.25", "--reward-norm", "minmax")
+    assert (serve.scorer, serve.clip_model) == ("clip", tiny_clip)
+    assert (serve.clip_baseline, serve.clip_alpha) == ("a cart", 0.25)
+    assert serve.normalization == "symlog"  # not asked for direct: VLM-RM's reward has no f
+    unset, default = served(), ServeConfig()
+    assert (unset.clip_baseline, unset.clip_alpha) == (default.clip_baseline, default.clip_alpha)
+    assert served("--clip-alpha", "0").clip_alpha == 0.0  # plain CLIP: 0 is a value, not unset
+    with pytest.raises(ValueError, match=r"^--clip-alpha 1.5: must be in \[0, 1\]$"):
+        served("--clip-alpha", "1.5")
+    with pytest.raises(ValueError, match="VLM-RM's \\(clip\\) has none"):
+        served("--normalization", "direct")
+
+
 @pytest.mark.slow  # a real `tadpole run` (server, learner, actor processes)
 @pytest.mark.timeout(900)
 def test_a_tadpole_run_on_the_clip_scorer_stores_the_clip_rewards(tmp_path, tiny_clip):
     """A short real `tadpole run --scorer clip`: the first training episode's stored text
-    rewards are the tiny CLIP's VLM-RM rewards of its re-rendered frames (baseline "")."""
+    rewards are the tiny CLIP's VLM-RM rewards of its re-rendered frames, with the baseline
+    and alpha given to `tadpole run`."""
     import os
     import subprocess
     import sys
@@ -225,7 +260,8 @@ def test_a_tadpole_run_on_the_clip_scorer_stores_the_clip_rewards(tmp_path, tiny
             "--task", task, "--steps", "80", "--actors", "1", "--episode-steps", "40",
             "--run-dir", str(run_dir), "--no-progress", "--set", "seed_steps=80",
             "batch_size=32", "num_samples=64", "num_elites=8", "iterations=2",
-            "updates_per_step=0.25", "eval_freq=40", "eval_episodes=1"]  # fmt: skip
+            "updates_per_step=0.25", "eval_freq=40", "eval_episodes=1",
+            "--clip-baseline", "a cart", "--clip-alpha", "0.25"]  # fmt: skip
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     done = subprocess.run(argv, capture_output=True, text=True, timeout=800, env=env)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -239,12 +275,14 @@ def test_a_tadpole_run_on_the_clip_scorer_stores_the_clip_rewards(tmp_path, tiny
         sim.step(action)
         frames.append(sim.render_views()[0])
     sim.close()
-    scorer = ClipScorer(tiny_clip, device="cpu")  # the run's server: baseline "", alpha 0.5
+    # the run's server: --clip-baseline "a cart" --clip-alpha 0.25 from `tadpole run`
+    scorer = ClipScorer(tiny_clip, baseline="a cart", alpha=0.25, device="cpu")
     job = ScoreJob(np.stack(frames), first.prompt, np.zeros(len(frames), np.uint64))
     want = scorer.score([job])[0].reward
     np.testing.assert_allclose(first.text_reward, want, rtol=1e-5, atol=1e-6)
-    other = ClipScorer(tiny_clip, baseline="a cart", device="cpu").score([job])[0].reward
-    assert np.abs(other - want).max() > 1e-4  # the check tells baselines apart
+    for other in (ClipScorer(tiny_clip, device="cpu"),  # the defaults: baseline "", alpha 0.5
+                  ClipScorer(tiny_clip, baseline="a cart", device="cpu")):  # fmt: skip
+        assert np.abs(other.score([job])[0].reward - want).max() > 1e-4  # told apart
     # the run folder is a prompt lab source: its eval videos with their logged returns
     from tadpole.prompts import load_source, main
 
