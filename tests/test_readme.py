@@ -272,7 +272,7 @@ def test_the_batch_invariant_cost_is_one_figure_everywhere():
     }
     for name, text in sources.items():
         text = " ".join(text.split())
-        assert re.search(r"3\.1x (s/frame )?in float32 and 5\.3x in bfloat16", text), name
+        assert re.search(r"1\.1-1\.3x (s/frame )?in float32 and 0\.9-1\.2x in bfloat16", text), name
 
 
 def test_the_readme_goes_install_commands_endpoint_job_docker_ray():

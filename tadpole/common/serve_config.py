@@ -119,7 +119,7 @@ class ServeConfig:
         metadata={
             "help": "diffusion scorers: run every batch-sensitive op on fixed-shape pieces, so a "
             "frame's reward does not depend on its batch company (auto: on on CPU, where it "
-            "cost 3.1x s/frame in float32 and 5.3x in bfloat16 on the real-width model; off "
+            "cost 1.1-1.3x s/frame in float32 and 0.9-1.2x in bfloat16 on the real-width model; off "
             "on GPU)"
         },
     )

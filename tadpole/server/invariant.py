@@ -32,9 +32,11 @@ So every op whose kernel sees the batch runs on pieces of ONE fixed shape, whate
 The same holds on a GPU (fixed shapes give cuBLAS/cuDNN/SDPA one kernel each);
 `scripts/gpu_invariance.py` checks it there.
 
-Cost (`tadpole bench real-arch`, real-width model, 2-core CPU under heavy shared load): 3.1x
-s/frame in float32 and 5.3x in bfloat16 against the mode off. This CPU has no native bf16; the
-likely cause is that each fixed-shape call converts and packs its weights again (not profiled).
+Cost (`tadpole bench real-arch`, real-width model, 2-core CPU at load 1-3, 3 runs): 1.1-1.3x
+s/frame in float32 and 0.9-1.2x in bfloat16 against the mode off. On the shipped toy model
+(`tadpole bench per-frame`, 1 thread) invariant / plain throughput is 0.91 at batch 2 and 0.82
+at batch 16: a piece of 4 samples runs about as fast per sample as the whole batch at batch 2,
+but at batch 16 the whole batch's larger kernels are worth about a fifth more on this CPU.
 """
 
 from __future__ import annotations
