@@ -195,7 +195,8 @@ def test_tadpole_run_scorer_clip_serves_the_clip_model(tmp_path, tiny_clip):
     """`tadpole run --scorer clip --model DIR`: the reward servers run `--scorer clip
     --clip-model DIR`; a missing CLIP folder is refused before anything starts."""
     from tadpole.job.argv import JobArgv
-    from tadpole.job.plan import RunConfig, check_config, make_plan
+    from tadpole.job.checks import check_config
+    from tadpole.job.plan import RunConfig, make_plan
 
     plan = make_plan(RunConfig(scorer="clip", model=tiny_clip), cuda=False)
     argv = JobArgv(plan, tmp_path).server(0, 1, str(tmp_path / "port"))
@@ -218,7 +219,8 @@ def test_tadpole_run_passes_vlmrms_baseline_and_alpha_to_the_clip_server(tmp_pat
     from tadpole.common.serve_config import ServeConfig
     from tadpole.config import parse
     from tadpole.job.argv import JobArgv
-    from tadpole.job.plan import Plan, RunConfig, check_config, make_plan
+    from tadpole.job.checks import check_config
+    from tadpole.job.plan import Plan, RunConfig, make_plan
 
     def served(*flags: str) -> ServeConfig:
         config = parse(RunConfig, ["--scorer", "clip", "--model", tiny_clip, *flags], prog="run")

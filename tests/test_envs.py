@@ -514,7 +514,8 @@ def test_meta_world_noise_range_is_the_papers_and_the_readmes_is_one_flag(tmp_pa
     from tadpole.actor.config import ActorConfig
     from tadpole.config import parse
     from tadpole.job.argv import JobArgv
-    from tadpole.job.plan import RunConfig, check_config, make_plan
+    from tadpole.job.checks import check_config
+    from tadpole.job.plan import RunConfig, make_plan
 
     assert envs.task_spec("mw-door-open").noise_range == (400, 500)
     default = make_plan(RunConfig(task="mw-door-open", scorer="mock"), cuda=False)

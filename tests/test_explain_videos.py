@@ -15,7 +15,8 @@ import pytest
 
 from tadpole.actor.config import ActorConfig
 from tadpole.job.argv import JobArgv
-from tadpole.job.plan import RunConfig, check_config, make_plan
+from tadpole.job.checks import check_config
+from tadpole.job.plan import RunConfig, make_plan
 
 TASK = "cartpole-swingup"
 STEPS = 3  # agent steps of the evaluation episode

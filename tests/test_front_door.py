@@ -192,7 +192,8 @@ def test_the_served_default_variant_is_the_models_own_unless_asked(kwargs, varia
 
 
 def test_run_with_the_toy_model_by_name_plans_its_contrastive_reward():
-    from tadpole.job.plan import RunConfig, check_config, make_plan
+    from tadpole.job.checks import check_config
+    from tadpole.job.plan import RunConfig, make_plan
     from tadpole.models import TOY_CARTPOLE
 
     for model in ("toy-cartpole", str(TOY_CARTPOLE)):  # by name or by folder: not refused

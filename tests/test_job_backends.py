@@ -516,7 +516,16 @@ def test_the_learner_imports_nothing_of_the_job_and_the_job_has_no_import_cycle(
     for path in job.glob("*.py"):
         name = f"tadpole.job.{path.stem}"
         graph[name] = set()
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        typing_only = {  # `if TYPE_CHECKING:` imports are for the type checker, not a cycle
+            id(n)
+            for block in ast.walk(tree)
+            if isinstance(block, ast.If) and getattr(block.test, "id", "") == "TYPE_CHECKING"
+            for n in ast.walk(block)
+        }
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
             if isinstance(node, ast.ImportFrom) and node.module:
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
                 graph[name] |= {n for n in names if n.startswith("tadpole.job.")}

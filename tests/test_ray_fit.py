@@ -10,7 +10,8 @@ import io
 
 import pytest
 
-from tadpole.job.plan import RunConfig, check_counts
+from tadpole.job.checks import check_counts
+from tadpole.job.plan import RunConfig
 from tadpole.job.progress import Progress
 from tadpole.job.ray_fit import fmt, live_nodes, place, shortfall
 from tadpole.protos import learner_pb2

@@ -1,6 +1,7 @@
 """`tadpole run`: one job definition, with backends that start its processes.
 
 plan.py        the config (RunConfig), the choices `auto` makes (Plan), resume
+checks.py      the refusals of a bad value, in one line, before anything starts
 argv.py        each child's command line, from the plan
 backend.py     the start/poll/stop protocol every backend implements; the learner watch
 local.py       the local backend: children of `tadpole run` on loopback

@@ -11,12 +11,12 @@ import sys
 from pathlib import Path
 
 from tadpole.common.threads import ThreadBudget, budget_for, parse_budget
+from tadpole.job.checks import server_normalization
 from tadpole.job.plan import (
     Plan,
     actor_episode_steps,
     default_action_repeat,
     saved_config,
-    server_normalization,
 )
 
 

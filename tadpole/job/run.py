@@ -38,10 +38,10 @@ from tadpole.common.signals import stop_on_signals, wait_stopped
 from tadpole.config import parse
 from tadpole.job import report
 from tadpole.job.backend import Backend, Interrupted, LearnerWatch, RunFailed
+from tadpole.job.checks import check_config
 from tadpole.job.plan import (
     Plan,
     RunConfig,
-    check_config,
     make_plan,
     resume_plan,
     saved_config,
