@@ -2,7 +2,10 @@
 per-batch latency (a GPU forward pass stand-in), with dynamic batching against --max-batch 1,
 in alternating rounds. Prints the gain (median and range), the histogram of batch sizes (from
 the server's /metrics), and a lone client's latency on both servers (batching must add no wait
-for it).
+for it). Beside them, the floor of grpcio itself on this machine: a bare echo server (no
+tadpole code) answering the same clients' requests, and the gain that floor allows: a batch's
+replies and the next requests are handled between model calls, so a cycle takes at least the
+model's time plus `clients` calls at the echo server's rate.
 
     tadpole bench batching [--clients 16] [--latency-ms 20] [--seconds 4] [--rounds 3]
         [--size 64] [--max-delay-ms 5] [--settle-ms MS]
@@ -15,6 +18,8 @@ import os
 import re
 import socket
 import statistics
+import subprocess
+import sys
 import time
 import urllib.request
 from dataclasses import dataclass
@@ -106,6 +111,59 @@ def measure(
     return Round(fps, buckets, (sum1 - sum0) / calls if calls else 0.0)
 
 
+ECHO_METHOD = "/tadpole.bench.Echo/Call"
+ECHO_REPLY = bytes(48)
+"""About a one-frame ScoreResponse's size."""
+
+
+def serve_echo() -> None:
+    """A bare grpcio server (no tadpole code) answering ECHO_METHOD; prints its port."""
+    from concurrent import futures
+
+    import grpc
+
+    from tadpole.common.grpc_server import Pools
+
+    handler = grpc.method_handlers_generic_handler(
+        ECHO_METHOD.split("/")[1],
+        {ECHO_METHOD.split("/")[2]: grpc.unary_unary_rpc_method_handler(lambda r, c: ECHO_REPLY)},
+    )
+    threads = Pools(work=64, quick=8).threads  # as many threads as tadpole serve's pools
+    server = grpc.server(futures.ThreadPoolExecutor(threads))
+    server.add_generic_rpc_handlers((handler,))
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    print(port, flush=True)
+    server.wait_for_termination()
+
+
+def echo_rate(clients: int, seconds: float, size: int) -> float:
+    """Calls/s of `clients` closed-loop clients against a bare grpcio echo server, each call
+    carrying a one-frame ScoreRequest's bytes (the floor of any server on grpcio here)."""
+    import grpc
+
+    from tadpole.client import build_request
+
+    frame = np.zeros((1, size, size, 3), np.uint8)
+    body = build_request(frame, PROMPT, [0], None, None, None, 0).SerializeToString()
+    code = "from tadpole.benchmarks.batching import serve_echo; serve_echo()"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        port = int(proc.stdout.readline())
+        channels = [grpc.insecure_channel(f"127.0.0.1:{port}") for _ in range(clients)]
+        calls = [c.unary_unary(ECHO_METHOD) for c in channels]
+        for call in calls:
+            call(body, timeout=30)
+        rate = closed_loop(clients, seconds, lambda i: (calls[i](body, timeout=30), 1)[1])
+        for c in channels:
+            c.close()
+        return rate
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def lone_latency(max_batch: int, latency_ms: float, calls: int, a) -> list[float]:
     """Milliseconds per call of one client alone, back to back."""
     from tadpole.client import RewardClient
@@ -189,11 +247,15 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     one = a.server_threads == "one"
     rest = (a.seconds, a.size, a.max_delay_ms, one, a.settle_ms)
-    plain, batched = [], []
+    plain, batched, echo = [], [], []
     for _ in range(a.rounds):
         plain.append(measure(1, a.clients, a.latency_ms, *rest))
         batched.append(measure(a.max_batch, a.clients, a.latency_ms, *rest))
+        echo.append(echo_rate(a.clients, a.seconds, a.size))
     gains = [b.fps / u.fps for u, b in zip(plain, batched, strict=True)]
+    # A cycle is at least the model's time plus every client's call at grpcio's own rate.
+    floors = [a.clients / (a.latency_ms / 1000.0 + a.clients / e) for e in echo]
+    floor_gains = [f / u.fps for f, u in zip(floors, plain, strict=True)]
     settle = "server default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
     print(
         f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
@@ -204,6 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  --max-batch 1:  {spread([r.fps for r in plain])} frames/s")
     print(f"  --max-batch {a.max_batch}: {spread([r.fps for r in batched])} frames/s")
     print(f"  batching gain:  {spread(gains)}x (target >= 12x quiet, >= 10x at load ~4)")
+    print(f"  grpcio floor: a bare echo server (no tadpole code): {spread(echo)} calls/s")
+    print(
+        f"    so {a.clients} clients and a {a.latency_ms:g} ms batch allow at most "
+        f"{spread(floors)} frames/s, a gain of {spread(floor_gains)}x"
+    )
     last = batched[-1]
     print(f"  batch sizes, last round ({last.frames_per_call:.1f} frames per model call):")
     for line in histogram_lines(last.buckets):

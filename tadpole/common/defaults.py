@@ -9,6 +9,12 @@ VARIANTS: tuple[RewardVariant, ...] = ("paper", "rec", "contrastive")
 """Every reward variant; the first is the default."""
 DEFAULT_VARIANT: RewardVariant = "paper"
 
+TermNormalization = Literal["symlog", "direct", "symexp"]
+"""The reward server's pointwise normalisation f of each weighted term (`server.reward`)."""
+DEFAULT_NORMALIZATION: TermNormalization = "symlog"
+RunNormalization = Literal["none", "minmax", "standardize"]
+"""The learner's empirical normalisation over a run's statistics (`common.normalization`)."""
+
 W_ALIGN = 2000.0
 """Default weight of the alignment term (paper: w1)."""
 W_REC = 200.0

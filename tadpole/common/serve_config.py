@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Literal
 
 from tadpole.common.defaults import (
     CLIP_MODEL,
+    DEFAULT_NORMALIZATION,
     IMAGE_MODEL,
     MOTION_ADAPTER,
     NOISE_RANGE_IMAGE,
@@ -19,6 +20,7 @@ from tadpole.common.defaults import (
     VIDEO_BASE_MODEL,
     W_ALIGN,
     W_REC,
+    TermNormalization,
 )
 
 if TYPE_CHECKING:
@@ -119,8 +121,8 @@ class ServeConfig:
         metadata={
             "help": "diffusion scorers: run every batch-sensitive op on fixed-shape pieces, so a "
             "frame's reward does not depend on its batch company (auto: on on CPU, where it "
-            "cost 1.1-1.3x s/frame in float32 and 0.9-1.2x in bfloat16 on the real-width model; off "
-            "on GPU)"
+            "cost 1.1-1.3x s/frame in float32 and 0.9-1.2x in bfloat16 on the real-width model; "
+            "off on GPU)"
         },
     )
     noise_range: tuple[int, int] = field(
@@ -150,8 +152,8 @@ class ServeConfig:
         default=None,
         metadata={"help": "default negative prompt for contrastive requests that send none"},
     )
-    normalization: Literal["symlog", "direct", "symexp"] = field(
-        default="symlog",
+    normalization: TermNormalization = field(
+        default=DEFAULT_NORMALIZATION,
         metadata={
             "help": "default reward normalisation f in f(w1*align) + f(w2*rec): symlog (the "
             "paper's), direct (none) or symexp; requests may name their own"

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from tadpole.common.defaults import RunNormalization, TermNormalization
 from tadpole.common.threads import budget_for, parse_budget
 from tadpole.config import parse
 from tadpole.job.checks import check_counts
@@ -61,14 +62,14 @@ class RunConfig:
     negative_prompt: str | None = field(
         default=None, metadata={"help": "negative prompt for the contrastive variant"}
     )
-    normalization: Literal["symlog", "direct", "symexp"] | None = field(
+    normalization: TermNormalization | None = field(
         default=None,
         metadata={
             "help": "the reward server's pointwise normalisation f (see tadpole serve; unset: "
             "the server's, or direct with --reward-norm minmax|standardize)"
         },
     )
-    reward_norm: Literal["none", "minmax", "standardize"] = field(
+    reward_norm: RunNormalization = field(
         default="none",
         metadata={
             "help": "the learner's empirical normalisation of the text reward over the run's "

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
 
+from tadpole.common.defaults import RunNormalization
 from tadpole.config import apply_overrides
 
 
@@ -317,7 +317,7 @@ class LearnConfig:
     checkpoint_every: int = field(
         default=5000, metadata={"help": "write a checkpoint every this many env steps"}
     )
-    reward_norm: Literal["none", "minmax", "standardize"] = field(
+    reward_norm: RunNormalization = field(
         default="none",
         metadata={
             "help": "rescale each training episode's text reward with running statistics of "

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import secrets
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -264,6 +264,6 @@ def parse_score_request(
         frames=batch,
         prompt=prompt,
         seeds=seed_array,
-        **asdict(params),
+        **vars(params),  # its fields (asdict would deep-copy them)
         timestep_seeds=np.asarray(timestep_seeds, dtype=np.uint64) if len(timestep_seeds) else None,
     )

@@ -39,24 +39,26 @@ cartpole frames scores "a pole pointing up" higher on hanging poles through it).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 
 # The defaults and variant names live in tadpole.common (no torch there); re-exported here.
+from tadpole.common.defaults import DEFAULT_NORMALIZATION as DEFAULT_NORMALIZATION
 from tadpole.common.defaults import DEFAULT_VARIANT as DEFAULT_VARIANT
 from tadpole.common.defaults import VARIANTS as VARIANTS
 from tadpole.common.defaults import W_ALIGN as W_ALIGN
 from tadpole.common.defaults import W_REC as W_REC
 from tadpole.common.defaults import RewardVariant as RewardVariant
+from tadpole.common.defaults import RunNormalization, TermNormalization
 
 PredictionType = Literal["epsilon", "v_prediction", "sample"]
-Normalization = Literal["symlog", "direct", "symexp", "minmax", "standardize"]
-NORMALIZATIONS: tuple[str, ...] = ("symlog", "direct", "symexp", "minmax", "standardize")
-"""Every normalisation; the first three are pointwise (`TERM_NORMALIZATIONS`)."""
-TERM_NORMALIZATIONS: tuple[str, ...] = ("symlog", "direct", "symexp")
+TERM_NORMALIZATIONS: tuple[str, ...] = get_args(TermNormalization)
 """The pointwise ones, applied to each weighted term by the reward server."""
-DEFAULT_NORMALIZATION = "symlog"
+NORMALIZATIONS: tuple[str, ...] = TERM_NORMALIZATIONS + tuple(
+    n for n in get_args(RunNormalization) if n != "none"
+)
+"""Every normalisation; the first three are pointwise (`TERM_NORMALIZATIONS`)."""
 
 
 def _acc_dtype(*xs: torch.Tensor) -> torch.dtype:
