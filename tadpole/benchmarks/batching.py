@@ -164,6 +164,13 @@ def echo_rate(clients: int, seconds: float, size: int) -> float:
         proc.wait()
 
 
+def floor_fps(clients: int, latency_ms: float, echo_calls_per_s: float) -> float:
+    """The most frames/s `clients` closed-loop single-frame clients can get when all are in one
+    batch: each cycle is the model's time plus every client's call at grpcio's own rate (the
+    replies and the next requests are handled between model calls)."""
+    return clients / (latency_ms / 1000.0 + clients / echo_calls_per_s)
+
+
 def lone_latency(max_batch: int, latency_ms: float, calls: int, a) -> list[float]:
     """Milliseconds per call of one client alone, back to back."""
     from tadpole.client import RewardClient
@@ -253,8 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         batched.append(measure(a.max_batch, a.clients, a.latency_ms, *rest))
         echo.append(echo_rate(a.clients, a.seconds, a.size))
     gains = [b.fps / u.fps for u, b in zip(plain, batched, strict=True)]
-    # A cycle is at least the model's time plus every client's call at grpcio's own rate.
-    floors = [a.clients / (a.latency_ms / 1000.0 + a.clients / e) for e in echo]
+    floors = [floor_fps(a.clients, a.latency_ms, e) for e in echo]
     floor_gains = [f / u.fps for f, u in zip(floors, plain, strict=True)]
     settle = "server default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
     print(
