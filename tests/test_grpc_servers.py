@@ -16,6 +16,7 @@ import importlib
 import logging
 import os
 import pkgutil
+import re
 import signal
 import subprocess
 import sys
@@ -172,14 +173,19 @@ def test_reflection_and_health_watch_take_the_watch_pool():
 
 
 def test_every_grpc_server_in_the_package_is_built_by_the_builder():
-    """No `grpc.server(` outside the builder: a new server cannot skip its guards."""
+    """No `grpc.server(` outside the builder: a new server cannot skip its guards. The one
+    other is `tadpole bench batching`'s bare echo server, which measures grpcio itself without
+    the project's code (so it must not have it); it binds to the loopback only."""
     package = Path(tadpole.protos.__file__).parents[1]
-    builders = [
+    builders = sorted(
         p.relative_to(package).as_posix()
         for p in package.rglob("*.py")
         if "grpc.server(" in p.read_text() and "protos" not in p.parts
-    ]
-    assert builders == ["common/grpc_server.py"]
+    )
+    assert builders == ["benchmarks/batching.py", "common/grpc_server.py"]
+    bench = (package / "benchmarks" / "batching.py").read_text()
+    assert bench.count("grpc.server(") == 1
+    assert re.findall(r"add_insecure_port\((.*)\)", bench) == ['"127.0.0.1:0"']
 
 
 @pytest.fixture(params=sorted(STARTERS))

@@ -236,3 +236,67 @@ def test_cli_serve_refuses_a_taken_metrics_port():
     assert run.returncode == 2, run.stdout + run.stderr
     assert f"tadpole serve: metrics port {port}: " in run.stderr
     assert "Traceback" not in run.stderr
+
+
+def _score(client, frames, bad):
+    from tadpole.protos import reward_pb2
+
+    if bad:
+        return client.stub.Score(reward_pb2.ScoreRequest(prompt=PROMPT, frames=b"xx", shape=[1]))
+    return client.score(frames, PROMPT)
+
+
+def _explain(client, frames, bad):
+    from tadpole.protos import reward_pb2
+
+    request = reward_pb2.ExplainRequest(
+        prompt=PROMPT,
+        frames=frames.tobytes(),
+        shape=[1] if bad else list(frames.shape),
+        seeds=list(range(len(frames))),
+        noise_levels=[200, 500],
+    )
+    return client.stub.Explain(request)
+
+
+def _clip(client, frames, bad):
+    return client.score_clip(frames, PROMPT, 0 if bad else 2, 1, seed=1)
+
+
+@pytest.mark.parametrize(
+    ("method", "protocol"),
+    [(_score, "grpc"), (_explain, "grpc-explain"), (_clip, "grpc-clip")],
+    ids=["Score", "Explain", "ScoreClip"],
+)
+def test_every_unary_grpc_method_is_counted_once_with_its_status_and_frames(method, protocol):
+    """Score, Explain and ScoreClip share one recorder (`observe_unary`): an answered call is
+    one OK with its frames, a refused one is one INVALID_ARGUMENT with none."""
+    import grpc
+
+    metrics = Metrics()
+    server = RewardServer(ServeConfig(port=0, warmup=False, video_scorer="mock"), metrics=metrics)
+    port = server.start()
+    exporter = MetricsServer(metrics, "127.0.0.1", 0)
+    exporter.start()
+    frames = np.random.default_rng(0).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8)
+    try:
+        with RewardClient(f"127.0.0.1:{port}", timeout_s=30) as client:
+            client.wait_ready(60)
+            method(client, frames, bad=False)
+            page = scrape(exporter.url)
+            assert requests(page, protocol) == 1
+            assert frames_scored(page, protocol) == 3
+            count = ("tadpole_request_seconds_count", (("protocol", protocol),))
+            assert page[count] == 1
+            with pytest.raises(Exception) as refused:
+                method(client, frames, bad=True)
+            if isinstance(refused.value, grpc.RpcError):
+                assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            page = scrape(exporter.url)
+            assert requests(page, protocol, "INVALID_ARGUMENT") == 1
+            assert requests(page, protocol) == 1 and frames_scored(page, protocol) == 3
+            others = {"grpc", "grpc-explain", "grpc-clip"} - {protocol}
+            assert all(requests(page, p) == 0 for p in others)
+    finally:
+        exporter.stop()
+        server.stop(0)

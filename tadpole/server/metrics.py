@@ -2,7 +2,8 @@
 
 `Metrics` is built by `tadpole serve` whatever the flags. Its recorders:
 
-- HTTP `POST /v1/score` (`protocol="http"`), gRPC `Score` (`"grpc"`),
+- HTTP `POST /v1/score` (`protocol="http"`) and `/v1/explain` (`"http-explain"`), gRPC `Score`
+  (`"grpc"`) and `Explain` (`"grpc-explain"`): the unary gRPC methods through `observe_unary`,
 - the video service: each `ScoreVideo` stream once it ends (`"grpc-video"`: its status, its
   length in seconds, the frames it received) and each `ScoreClip` (`"grpc-clip"`),
 - the image batcher's model calls and queue depth.
@@ -14,8 +15,9 @@ prometheus_client, no torch, FastAPI or gRPC import.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 from prometheus_client import (
     CollectorRegistry,
@@ -30,6 +32,32 @@ if TYPE_CHECKING:
     from wsgiref.simple_server import WSGIServer
 
     from tadpole.server.service import ScoringCore
+
+
+R = TypeVar("R")
+
+
+def observe_unary(
+    metrics: RequestMetrics | None,
+    protocol: str,
+    context: Any,
+    call: Callable[[], R],
+    frames: Callable[[R], int],
+) -> R:
+    """Run a unary gRPC method's body and record it once: OK with `frames(response)`, else the
+    code it aborted with (UNKNOWN for an exception that set none) and 0 frames."""
+    started = time.perf_counter()
+    try:
+        response = call()
+    except BaseException:
+        if metrics is not None:
+            code = context.code()
+            name = "UNKNOWN" if code is None else code.name
+            metrics.observe_request(protocol, name, time.perf_counter() - started, 0)
+        raise
+    if metrics is not None:
+        metrics.observe_request(protocol, "OK", time.perf_counter() - started, frames(response))
+    return response
 
 
 class RequestMetrics(Protocol):

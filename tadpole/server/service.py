@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections.abc import Callable
 from concurrent import futures
 from pathlib import Path
@@ -28,7 +27,7 @@ from tadpole.common.serve_config import ServeConfig, batch_invariant_setting
 from tadpole.common.status import NotReady, Overloaded, abort, deadline_of, time_left
 from tadpole.common.transport import Admission
 from tadpole.protos import reward_pb2, reward_pb2_grpc
-from tadpole.server.metrics import RequestMetrics
+from tadpole.server.metrics import RequestMetrics, observe_unary
 from tadpole.server.requests import InvalidRequest, parse_score_request, reward_values
 from tadpole.server.scorer import FrameTerms, ScoreJob, Scorer
 from tadpole.server.video_core import VideoCore, build_video_scorer
@@ -229,25 +228,17 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
         return core
 
     def Score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
-        started = time.perf_counter()
-        admission, nbytes = self._admission, len(request.frames)
-        refused = admission.try_bytes(nbytes)  # its call slot: taken by the server's pools
-        if refused is not None:
-            self._observe(grpc.StatusCode.RESOURCE_EXHAUSTED, started, 0)
-            abort(context, Overloaded(refused))
-        try:
-            response = self._score(request, context)
-        except BaseException:
-            self._observe(context.code() or grpc.StatusCode.UNKNOWN, started, 0)
-            raise
-        finally:
-            admission.release_bytes(nbytes)
-        self._observe(grpc.StatusCode.OK, started, len(response.rewards))
-        return response
+        def admitted() -> reward_pb2.ScoreResponse:
+            admission, nbytes = self._admission, len(request.frames)
+            refused = admission.try_bytes(nbytes)  # its call slot: taken by the server's pools
+            if refused is not None:
+                abort(context, Overloaded(refused))
+            try:
+                return self._score(request, context)
+            finally:
+                admission.release_bytes(nbytes)
 
-    def _observe(self, code: grpc.StatusCode, started: float, frames: int) -> None:
-        if self._metrics is not None:
-            self._metrics.observe_request("grpc", code.name, time.perf_counter() - started, frames)
+        return observe_unary(self._metrics, "grpc", context, admitted, lambda r: len(r.rewards))
 
     def _score(self, request: reward_pb2.ScoreRequest, context: grpc.ServicerContext):
         core = self._core(context)
@@ -287,7 +278,13 @@ class RewardServicer(reward_pb2_grpc.RewardServiceServicer):
     def Explain(self, request: reward_pb2.ExplainRequest, context: grpc.ServicerContext):
         from tadpole.server.explain import grpc_explain
 
-        return grpc_explain(self._core(context), request, context, self._admission)
+        def explained() -> reward_pb2.ExplainResponse:
+            return grpc_explain(self._core(context), request, context, self._admission)
+
+        def frames(response: reward_pb2.ExplainResponse) -> int:
+            return request.shape[0] if len(request.shape) else 0  # valid once it was answered
+
+        return observe_unary(self._metrics, "grpc-explain", context, explained, frames)
 
 
 class RewardServer:

@@ -41,7 +41,7 @@ from tadpole.common.status import (
 from tadpole.common.transport import Admission, is_unparseable, unparseable_reason
 from tadpole.common.wire import WireError, decode_frames
 from tadpole.protos import reward_pb2, video_pb2, video_pb2_grpc
-from tadpole.server.metrics import RequestMetrics
+from tadpole.server.metrics import RequestMetrics, observe_unary
 from tadpole.server.requests import (
     reward_values,
 )
@@ -316,14 +316,13 @@ class VideoRewardServicer(video_pb2_grpc.VideoRewardServiceServicer):
             abort(context, e)
 
     def ScoreClip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
-        started = time.perf_counter()
-        try:
-            response = self._admitted_clip(request, context)
-        except BaseException:
-            self._observe("grpc-clip", context.code() or grpc.StatusCode.UNKNOWN, started, 0)
-            raise
-        self._observe("grpc-clip", grpc.StatusCode.OK, started, len(response.rewards))
-        return response
+        return observe_unary(
+            self._metrics,
+            "grpc-clip",
+            context,
+            lambda: self._admitted_clip(request, context),
+            lambda r: len(r.rewards),
+        )
 
     def _admitted_clip(self, request: video_pb2.ScoreClipRequest, context: grpc.ServicerContext):
         core = self._core(context)
