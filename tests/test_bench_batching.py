@@ -1,5 +1,6 @@
 """`tadpole bench batching` run small against real `tadpole serve` subprocesses: it prints the
-gain, grpcio's own floor (a bare echo server, measured beside it) and the batch histogram."""
+gain, grpcio's own floor (a bare echo server, measured beside it), the bare server through the
+batcher, and the batch histogram."""
 
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ def test_the_batching_bench_runs_small_and_reports_the_grpcio_floor(capsys):
     assert floor and float(floor[1]) > 0, out
     bound = re.search(r"allow at most +(\d+\.\d) .* a gain of +(\d+\.\d)", out)
     assert bound and float(bound[1]) > 0, out
+    batcher = re.search(r"through the batcher \(2 ms sleep, no other .*\): +(\d+\.\d)", out)
+    assert batcher and float(batcher[1]) > 0, out
     assert "frames per model call" in out and "lone client, --max-batch 32" in out
 
 

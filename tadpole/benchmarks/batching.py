@@ -22,11 +22,14 @@ import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from tadpole.benchmarks.common import closed_loop, served
+from tadpole.common.batcher import CALLER_HEADER
 
 PROMPT = "a person standing"
 
@@ -116,17 +119,48 @@ ECHO_REPLY = bytes(48)
 """About a one-frame ScoreResponse's size."""
 
 
-def serve_echo() -> None:
-    """A bare grpcio server (no tadpole code) answering ECHO_METHOD; prints its port."""
+def serve_echo(
+    latency_ms: float | None = None,
+    max_batch: int = 32,
+    max_delay_ms: float = 5.0,
+    settle_ms: float | None = None,
+) -> None:
+    """A bare grpcio server answering ECHO_METHOD; prints its port. With `latency_ms`, each
+    call goes through tadpole's DynamicBatcher (as `tadpole serve --max-batch --max-delay-ms
+    --settle-ms` sets it up, callers by metadata) to a sleep of that long per batch; else it is
+    answered at once (no tadpole code at all)."""
     from concurrent import futures
 
     import grpc
 
+    from tadpole.common.batcher import DynamicBatcher, grpc_caller
     from tadpole.common.grpc_server import Pools
+    from tadpole.common.serve_config import ServeConfig
 
+    def answer(request: bytes, context: grpc.ServicerContext) -> bytes:
+        return ECHO_REPLY
+
+    if latency_ms is not None:
+        settle = ServeConfig().settle_ms if settle_ms is None else settle_ms
+
+        def model(items: Sequence[bytes]) -> list[bytes]:
+            time.sleep(latency_ms / 1000.0)
+            return [ECHO_REPLY] * len(items)
+
+        batcher: DynamicBatcher[bytes, bytes] = DynamicBatcher(
+            model,
+            max_batch=max_batch,
+            max_delay_s=max_delay_ms / 1000.0,
+            max_queue=ServeConfig().max_queue,
+            settle_s=None if settle is None else settle / 1000.0,
+        )
+
+        def answer(request: bytes, context: grpc.ServicerContext) -> bytes:
+            return batcher.submit(request, 1, None, grpc_caller(context)).result()
+
+    service, method = ECHO_METHOD.split("/")[1:]
     handler = grpc.method_handlers_generic_handler(
-        ECHO_METHOD.split("/")[1],
-        {ECHO_METHOD.split("/")[2]: grpc.unary_unary_rpc_method_handler(lambda r, c: ECHO_REPLY)},
+        service, {method: grpc.unary_unary_rpc_method_handler(answer)}
     )
     threads = Pools(work=64, quick=8).threads  # as many threads as tadpole serve's pools
     server = grpc.server(futures.ThreadPoolExecutor(threads))
@@ -137,25 +171,32 @@ def serve_echo() -> None:
     server.wait_for_termination()
 
 
-def echo_rate(clients: int, seconds: float, size: int) -> float:
-    """Calls/s of `clients` closed-loop clients against a bare grpcio echo server, each call
-    carrying a one-frame ScoreRequest's bytes (the floor of any server on grpcio here)."""
+def echo_rate(clients: int, seconds: float, size: int, *batching: Any) -> float:
+    """Calls/s of `clients` closed-loop clients against `serve_echo(*batching)`, each call
+    carrying a one-frame ScoreRequest's bytes and naming its caller, as RewardClient does."""
     import grpc
 
     from tadpole.client import build_request
 
     frame = np.zeros((1, size, size, 3), np.uint8)
     body = build_request(frame, PROMPT, [0], None, None, None, 0).SerializeToString()
-    code = "from tadpole.benchmarks.batching import serve_echo; serve_echo()"
+    args = ", ".join(repr(b) for b in batching)
+    code = f"from tadpole.benchmarks.batching import serve_echo; serve_echo({args})"
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
         port = int(proc.stdout.readline())
         channels = [grpc.insecure_channel(f"127.0.0.1:{port}") for _ in range(clients)]
         calls = [c.unary_unary(ECHO_METHOD) for c in channels]
-        for call in calls:
-            call(body, timeout=30)
-        rate = closed_loop(clients, seconds, lambda i: (calls[i](body, timeout=30), 1)[1])
+        callers = [((CALLER_HEADER, f"bench-{i}"),) for i in range(clients)]
+
+        def call(i: int) -> int:
+            calls[i](body, timeout=30, metadata=callers[i])
+            return 1
+
+        for i in range(clients):
+            call(i)
+        rate = closed_loop(clients, seconds, call)
         for c in channels:
             c.close()
         return rate
@@ -254,14 +295,17 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     one = a.server_threads == "one"
     rest = (a.seconds, a.size, a.max_delay_ms, one, a.settle_ms)
-    plain, batched, echo = [], [], []
+    plain, batched, echo, bare = [], [], [], []
     for _ in range(a.rounds):
         plain.append(measure(1, a.clients, a.latency_ms, *rest))
         batched.append(measure(a.max_batch, a.clients, a.latency_ms, *rest))
         echo.append(echo_rate(a.clients, a.seconds, a.size))
+        batching = (a.latency_ms, a.max_batch, a.max_delay_ms, a.settle_ms)
+        bare.append(echo_rate(a.clients, a.seconds, a.size, *batching))
     gains = [b.fps / u.fps for u, b in zip(plain, batched, strict=True)]
     floors = [floor_fps(a.clients, a.latency_ms, e) for e in echo]
     floor_gains = [f / u.fps for f, u in zip(floors, plain, strict=True)]
+    bare_gains = [b / u.fps for b, u in zip(bare, plain, strict=True)]
     settle = "server default" if a.settle_ms is None else f"{a.settle_ms:g} ms"
     print(
         f"batching: {a.clients} clients, single {a.size}x{a.size} frames, mock scorer "
@@ -276,6 +320,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"    so {a.clients} clients and a {a.latency_ms:g} ms batch allow at most "
         f"{spread(floors)} frames/s, a gain of {spread(floor_gains)}x"
+    )
+    print(
+        f"  the same bare server through the batcher ({a.latency_ms:g} ms sleep, no other "
+        f"tadpole code): {spread(bare)} frames/s, a gain of {spread(bare_gains)}x"
     )
     last = batched[-1]
     print(f"  batch sizes, last round ({last.frames_per_call:.1f} frames per model call):")
