@@ -334,3 +334,48 @@ def test_before_any_caller_is_known_the_clock_gathers_the_first_batch():
     assert (first.result(30), second.result(30)) == ("done:a", "done:b")
     assert fn.batches == [["a", "b"]]
     b.close()
+
+
+def watch_gathering(b: DynamicBatcher) -> threading.Event:
+    """An event set each time b's worker waits with a timeout: it is gathering a batch."""
+    gathering, plain_wait = threading.Event(), b._cond.wait
+
+    def wait(timeout=None):
+        if timeout is not None:
+            gathering.set()
+        return plain_wait(timeout)
+
+    b._cond.wait = wait  # type: ignore[method-assign]
+    return gathering
+
+
+@pytest.mark.parametrize("completes", ["units", "callers"])
+def test_the_arrival_that_completes_a_gathering_batch_closes_it_at_once(completes):
+    """Arrivals do not wake a worker gathering a batch, except the one that completes it: the
+    units that fill it, or the last caller it expects. After the first batch, the settle
+    window keeps each batch open for 60 s here."""
+    fn = Recorder()
+    b = DynamicBatcher(fn, max_batch=3, max_delay_s=0.0, max_queue=10, settle_s=60.0)
+    gathering = watch_gathering(b)
+    if completes == "callers":  # two batches, so that A and B are the callers expected
+        fn.gate.clear()
+        warm = b.submit("warm", caller="A")
+        assert fn.entered.wait(30)
+        pair = [b.submit("a0", caller="A"), b.submit("b0", caller="B")]
+        fn.gate.set()
+        assert [f.result(30) for f in (warm, *pair)] == ["done:warm", "done:a0", "done:b0"]
+        gathering.clear()
+        first = b.submit("a1", caller="A")
+        assert gathering.wait(30)  # the worker holds a1 and waits for B
+        rest = [b.submit("b1", caller="B")]
+        expected = ["a1", "b1"]
+    else:  # no callers: the clock or a full batch closes it
+        assert b.submit("warm").result(30) == "done:warm"  # the first batch goes at once
+        gathering.clear()
+        first = b.submit("x1")
+        assert gathering.wait(30)  # the worker holds x1, waiting up to 60 s for more
+        rest = [b.submit("x2"), b.submit("x3")]  # x2 leaves room; x3 fills the batch
+        expected = ["x1", "x2", "x3"]
+    assert [f.result(30) for f in (first, *rest)] == [f"done:{x}" for x in expected]
+    assert fn.batches[-1] == expected
+    b.close()

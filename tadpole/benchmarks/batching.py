@@ -162,7 +162,8 @@ def serve_echo(
     handler = grpc.method_handlers_generic_handler(
         service, {method: grpc.unary_unary_rpc_method_handler(answer)}
     )
-    threads = Pools(work=64, quick=8).threads  # as many threads as tadpole serve's pools
+    c = ServeConfig()  # as many threads as tadpole serve's pools
+    threads = Pools(work=c.threads - c.reserve_threads, quick=c.reserve_threads).threads
     server = grpc.server(futures.ThreadPoolExecutor(threads))
     server.add_generic_rpc_handlers((handler,))
     port = server.add_insecure_port("127.0.0.1:0")

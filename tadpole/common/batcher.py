@@ -5,19 +5,20 @@ when that first request was queued) for more, up to `max_batch` units, and calls
 function once. With `idle_s` set, a batch also closes once no new request has arrived for that
 long, so a lone request waits only `idle_s`.
 
-With `settle_s` set, the next batch stays open that long after each model call, so the
-clients just answered can send again and join it. Requests that name their `caller` (a key
-per client: the servers pass the client's id or its peer) are batched by who is active, not
-by the clock alone: the callers of the last two batches are the ones expected, and a batch
-closes as soon as every one of them has a request in it (so a lone client never waits), when
-it is full, or when the wait above ends for the missing ones (a client that went away costs at
-most two such waits). Before any caller is known (the first batch), the clock alone decides.
-This is how dynamic batchers that wait for known-active clients fill their batches:
-closed-loop clients answered by one model call come back into one batch instead of
-splitting into groups that take turns. The queue is bounded (`QueueFull` when it is
-full), expired requests are dropped before they are computed, and a batch that fails is
-retried request by request so one bad request cannot spoil the others. Results come back as
-`concurrent.futures.Future`s, which thread-pool servers wait on and asyncio servers wrap.
+With `settle_s` set, the next batch stays open that long after each model call, so the clients
+just answered can send again and join it. Requests that name their `caller` (a key per client:
+the servers pass the client's id or its peer) are batched by who is active, not by the clock
+alone: the callers of the last two batches are the ones expected, and a batch closes as soon as
+every one of them has a request in it (so a lone client never waits), when it is full, or when
+the wait above ends for the missing ones (a client that went away costs at most two such
+waits). Only the arrival that completes a batch wakes the worker gathering it. Before any
+caller is known (the first batch), the clock alone decides. This is how dynamic batchers that
+wait for known-active clients fill their batches: closed-loop clients answered by one model
+call come back into one batch instead of splitting into groups that take turns. The queue is
+bounded (`QueueFull` when it is full), expired requests are dropped before they are computed,
+and a batch that fails is retried request by request so one bad request cannot spoil the
+others. Results come back as `concurrent.futures.Future`s, which thread-pool servers wait on
+and asyncio servers wrap.
 """
 
 from __future__ import annotations
@@ -120,6 +121,11 @@ class DynamicBatcher(Generic[T, R]):
         self.on_batch = on_batch
         self.stats = BatcherStats()
         self._queue: deque[_Pending[T, R]] = deque()
+        self._gathering = False
+        """Whether the worker is gathering a batch: then an arrival wakes it only when it
+        completes the batch (`_missing` empty, or `_room` used up)."""
+        self._missing: set[Hashable] | None = None
+        self._room = 0
         self._cond = threading.Condition()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -149,9 +155,24 @@ class DynamicBatcher(Generic[T, R]):
             if len(self._queue) >= self.max_queue:
                 self.stats.rejected += 1
                 raise QueueFull(f"queue full: {len(self._queue)} requests waiting")
-            self._queue.append(pending)
-            self._cond.notify()
+            self._enqueue(pending)
         return pending.future
+
+    def _enqueue(self, pending: _Pending[T, R]) -> None:
+        """Queue `pending` (the lock held); wake the worker if it waits for it.
+
+        While a batch is gathered, only the arrival that completes it (the last expected
+        caller, or the units that fill it) wakes the worker: the others would only wake it to
+        wait again, a thread hand-off each on the servers' critical path."""
+        self._queue.append(pending)
+        if not self._gathering:
+            self._cond.notify()
+            return
+        self._room -= pending.size
+        if self._missing is not None:
+            self._missing.discard(pending.caller)
+        if self._room <= 0 or (self._missing is not None and not self._missing):
+            self._cond.notify()
 
     def submit_parts(
         self,
@@ -188,8 +209,7 @@ class DynamicBatcher(Generic[T, R]):
                     raise QueueFull(f"queue full: {len(self._queue)} requests waiting")
                 current.append(pending.future)
                 pending.future.add_done_callback(lambda f: part_done(i, f))
-                self._queue.append(pending)
-                self._cond.notify()
+                self._enqueue(pending)
 
         def part_done(i: int, part: Future[R]) -> None:
             if whole.done():
@@ -256,25 +276,33 @@ class DynamicBatcher(Generic[T, R]):
             expected: set[Hashable] = set().union(*self._recent)
             known = first.caller is not None and bool(expected)  # else: by the clock alone
             present = {first.caller}
-            while units < self.max_batch:
-                if not self._queue:
-                    if known and expected <= present:  # everyone active is in: go now
+            try:
+                while units < self.max_batch:
+                    if not self._queue:
+                        if known and expected <= present:  # everyone active is in: go now
+                            break
+                        close_at = until
+                        if self.idle_s is not None:
+                            close_at = min(until, last_arrival + self.idle_s)
+                        remaining = close_at - time.monotonic()
+                        if remaining <= 0 or self._closed:
+                            break
+                        # Arrivals from now on wake us only when they complete the batch.
+                        self._gathering = True
+                        self._missing = expected - present if known else None
+                        self._room = self.max_batch - units
+                        self._cond.wait(remaining)
+                        self._gathering = False
+                        continue
+                    if units + self._queue[0].size > self.max_batch:
                         break
-                    close_at = until
-                    if self.idle_s is not None:
-                        close_at = min(until, last_arrival + self.idle_s)
-                    remaining = close_at - time.monotonic()
-                    if remaining <= 0 or self._closed:
-                        break
-                    self._cond.wait(remaining)
-                    continue
-                if units + self._queue[0].size > self.max_batch:
-                    break
-                nxt = self._queue.popleft()
-                last_arrival = max(last_arrival, nxt.queued_at)
-                batch.append(nxt)
-                present.add(nxt.caller)
-                units += nxt.size
+                    nxt = self._queue.popleft()
+                    last_arrival = max(last_arrival, nxt.queued_at)
+                    batch.append(nxt)
+                    present.add(nxt.caller)
+                    units += nxt.size
+            finally:
+                self._gathering = False
             return batch
 
     def _live(self, batch: list[_Pending[T, R]]) -> list[_Pending[T, R]]:
