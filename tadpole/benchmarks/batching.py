@@ -137,11 +137,13 @@ def serve_echo(
     from tadpole.common.grpc_server import Pools
     from tadpole.common.serve_config import ServeConfig
 
+    c = ServeConfig()  # tadpole serve's defaults
+
     def answer(request: bytes, context: grpc.ServicerContext) -> bytes:
         return ECHO_REPLY
 
     if latency_ms is not None:
-        settle = ServeConfig().settle_ms if settle_ms is None else settle_ms
+        settle = c.settle_ms if settle_ms is None else settle_ms
 
         def model(items: Sequence[bytes]) -> list[bytes]:
             time.sleep(latency_ms / 1000.0)
@@ -151,7 +153,7 @@ def serve_echo(
             model,
             max_batch=max_batch,
             max_delay_s=max_delay_ms / 1000.0,
-            max_queue=ServeConfig().max_queue,
+            max_queue=c.max_queue,
             settle_s=None if settle is None else settle / 1000.0,
         )
 
@@ -162,8 +164,7 @@ def serve_echo(
     handler = grpc.method_handlers_generic_handler(
         service, {method: grpc.unary_unary_rpc_method_handler(answer)}
     )
-    c = ServeConfig()  # as many threads as tadpole serve's pools
-    threads = Pools(work=c.threads - c.reserve_threads, quick=c.reserve_threads).threads
+    threads = Pools(work=c.threads - c.reserve_threads, quick=c.reserve_threads).threads  # as serve
     server = grpc.server(futures.ThreadPoolExecutor(threads))
     server.add_generic_rpc_handlers((handler,))
     port = server.add_insecure_port("127.0.0.1:0")

@@ -291,8 +291,7 @@ class DynamicBatcher(Generic[T, R]):
                         self._gathering = True
                         self._missing = expected - present if known else None
                         self._room = self.max_batch - units
-                        self._cond.wait(remaining)
-                        self._gathering = False
+                        self._cond.wait(remaining)  # (the lock is ours again from here on)
                         continue
                     if units + self._queue[0].size > self.max_batch:
                         break
@@ -301,7 +300,7 @@ class DynamicBatcher(Generic[T, R]):
                     batch.append(nxt)
                     present.add(nxt.caller)
                     units += nxt.size
-            finally:
+            finally:  # the lock is released with the batch: arrivals wake the worker again
                 self._gathering = False
             return batch
 
