@@ -18,6 +18,8 @@ from tadpole.server.invariant import (
     BatchInvariantConv2d,
     BatchInvariantGroupNorm,
     BatchInvariantLinear,
+    as_in_fixed_chunks,
+    in_fixed_chunks,
     make_batch_invariant,
 )
 from tadpole.server.scorer import ScoreJob
@@ -139,6 +141,106 @@ def test_make_batch_invariant_twice_wraps_attention_once():
     attn = Attention(64, heads=1, dim_head=64)
     make_batch_invariant(make_batch_invariant(attn))
     assert not isinstance(attn.processor.inner, BatchInvariantAttnProcessor)
+
+
+class _Calls:
+    """A row-wise op that records the row count of every call it gets."""
+
+    def __init__(self, op):
+        self.op, self.rows = op, []
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        self.rows.append(x.shape[0])
+        return self.op(x)
+
+
+class _Owner:
+    """Stands in for the module that keeps the verdicts."""
+
+
+def test_a_whole_call_is_taken_where_it_gave_the_pieces_bits_and_only_then():
+    x = torch.randn(10, 3, generator=torch.Generator().manual_seed(0))
+    row_wise = _Calls(lambda t: t * 2 + 1)
+    owner = _Owner()
+    first = as_in_fixed_chunks(owner, row_wise, 4, x)
+    row_wise.rows.clear()
+    again = as_in_fixed_chunks(owner, row_wise, 4, x)
+    assert row_wise.rows == [10]  # checked once, then one whole call
+    torch.testing.assert_close(again, in_fixed_chunks(row_wise, 4, x), atol=0, rtol=0)
+    torch.testing.assert_close(first, again, atol=0, rtol=0)
+
+    by_count = _Calls(lambda t: t + t.shape[0])  # each row's result depends on its company
+    owner = _Owner()
+    for _ in range(2):
+        by_count.rows.clear()
+        out = as_in_fixed_chunks(owner, by_count, 4, x)
+        torch.testing.assert_close(out, x + 4, atol=0, rtol=0)  # the pieces' bits
+    assert by_count.rows == [4, 4, 4]  # the whole call was refused for good
+
+
+def test_a_whole_call_that_changes_the_layout_is_refused():
+    """Same values in other strides would let the next op pick another kernel."""
+
+    def transposed_when_whole(t: torch.Tensor) -> torch.Tensor:
+        return t.clone() if t.shape[0] == 4 else t.t().contiguous().t()
+
+    layout = _Calls(transposed_when_whole)
+    owner = _Owner()
+    x = torch.randn(10, 3)
+    as_in_fixed_chunks(owner, layout, 4, x)
+    layout.rows.clear()
+    out = as_in_fixed_chunks(owner, layout, 4, x)
+    assert layout.rows == [4, 4, 4] and out.is_contiguous()
+
+
+def test_every_signature_gets_its_own_verdict(monkeypatch):
+    """The rows, the layout and the thread count each pick a kernel; cuDNN benchmarking picks
+    by timing, so it gets none."""
+    row_wise = _Calls(lambda t: t * 2)
+    owner = _Owner()
+    x = torch.randn(12, 8, 8)
+    for args in (x[:10], x[:6], x[:6].transpose(1, 2)):
+        row_wise.rows.clear()
+        as_in_fixed_chunks(owner, row_wise, 4, args)
+        assert len(row_wise.rows) > 1  # a new signature: checked first
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1 if threads > 1 else 2)
+        row_wise.rows.clear()
+        as_in_fixed_chunks(owner, row_wise, 4, x[:10])
+        assert len(row_wise.rows) > 1
+    finally:
+        torch.set_num_threads(threads)
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", True)
+    row_wise.rows.clear()
+    as_in_fixed_chunks(owner, row_wise, 4, x[:10])
+    assert row_wise.rows == [4, 4, 4]
+
+
+@pytest.mark.parametrize("kernel", [1, 3])
+def test_a_convolution_whose_kernel_switches_with_the_batch_keeps_its_pieces(kernel):
+    """At 1 thread PyTorch gives a 1x1 convolution of 16+ samples to oneDNN and fewer to its
+    own kernel, which sums in another order: the check must see that, and a frame keep its bits
+    alone and in a batch of 32 samples, whichever way each batch was run."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        conv = make_batch_invariant(
+            torch.nn.Conv2d(64, 64, kernel, padding=kernel // 2).eval(), samples_per_call=4
+        )
+        x = torch.randn(32, 64, 16, 16, generator=torch.Generator().manual_seed(1))
+        with torch.inference_mode():
+            alone, in_batch = conv(x[:1]), conv(x)
+            plain = torch.nn.Conv2d.forward(conv, x)
+            torch.testing.assert_close(alone, in_batch[:1], atol=0, rtol=0)
+            torch.testing.assert_close(conv(x[5:]), in_batch[5:], atol=0, rtol=0)
+        verdicts = {key[1][0]: whole for key, whole in conv._whole_call_verdicts.items()}
+        if kernel == 1:
+            assert verdicts[(32, 64, 16, 16)] is False
+            assert not torch.equal(plain[:1], alone)  # the switch the check caught
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,10 @@
   encoder (the prompt is encoded once and cached, so its size does not count per frame).
 
 Each (model, dtype, batch-invariant mode) runs in its own process, so peak RSS is its own.
-Per run: one frame alone, then the same frame (same seed) first in a batch of `--frames`;
-s/frame is the batch's time per frame, the shift is |reward alone - reward in the batch|.
+Per run: one frame alone, then the same frame (same seed) first in a batch of `--frames`,
+twice; s/frame is the second batch's time per frame ("first": the first batch's, which with
+the mode on also pays for checking, once per op and shape, which ops may run whole), the
+shift is |reward alone - reward in the batch|.
 Heavy: the full-size UNet at 512 px takes minutes per frame on a 2-core CPU.
 """
 
@@ -98,7 +100,8 @@ def _random_sd21(dtype_name: str, batch_invariant: bool, device: str = "cpu"):
 
 
 def _one(model: str, folder: str, dtype: str, invariant: bool, frames: int) -> dict:
-    """One measurement, in this process: a frame alone, then first in a batch of `frames`."""
+    """One measurement, in this process: a frame alone, then first in a batch of `frames`
+    (twice: the first batch of a shape is not the steady cost)."""
     import numpy as np
 
     from tadpole.server.diffusion import DiffusionScorer
@@ -115,15 +118,18 @@ def _one(model: str, folder: str, dtype: str, invariant: bool, frames: int) -> d
     seeds = np.arange(frames, dtype=np.uint64) + 7
     prompt = "a person standing"
     alone = scorer.score([ScoreJob(batch[:1], prompt, seeds[:1])])[0]  # also the warm-up
-    t0 = time.perf_counter()
-    together = scorer.score([ScoreJob(batch, prompt, seeds)])[0]
-    per_frame = (time.perf_counter() - t0) / frames
+    per_frame = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        together = scorer.score([ScoreJob(batch, prompt, seeds)])[0]
+        per_frame.append((time.perf_counter() - t0) / frames)
     return {
         "model": model,
         "dtype": dtype,
         "invariant": invariant,
         "load_s": load_s,
-        "s_per_frame": per_frame,
+        "s_per_frame": per_frame[1],
+        "first_s_per_frame": per_frame[0],
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
         "shift": float(abs(alone.reward[0] - together.reward[0])),
         "reward": float(alone.reward[0]),
@@ -164,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
 
             folder = str(make_tiny_model(Path(tmp) / "real-width", size="real-width"))
         print(
-            f"{'model':<11} {'dtype':<9} {'invariant':<9} {'s/frame':>8} {'peak RSS':>9} "
-            f"{'shift':>9}  load",
+            f"{'model':<11} {'dtype':<9} {'invariant':<9} {'s/frame':>8} {'first':>7} "
+            f"{'peak RSS':>9} {'shift':>9}  load",
             flush=True,
         )
         rows = []
@@ -182,8 +188,9 @@ def main(argv: list[str] | None = None) -> int:
                     r = json.loads(out.stdout.strip().splitlines()[-1])
                     rows.append(r)
                     print(
-                        f"{model:<11} {dtype:<9} {mode:<9} {r['s_per_frame']:>8.2f} "
-                        f"{r['peak_rss_gib']:>7.2f} G {r['shift']:>9.2g}  {r['load_s']:.0f} s",
+                        f"{model:<11} {dtype:<9} {mode:<9} {r['s_per_frame']:>8.3f} "
+                        f"{r['first_s_per_frame']:>7.3f} {r['peak_rss_gib']:>7.2f} G "
+                        f"{r['shift']:>9.2g}  {r['load_s']:.0f} s",
                         flush=True,
                     )
         for model in models:

@@ -29,6 +29,17 @@ So every op whose kernel sees the batch runs on pieces of ONE fixed shape, whate
   check on this CPU but not the real-width model end to end, so it stays chunked.)
 - `LayerNorm`, elementwise ops, softmax: row-wise kernels, no reduction across rows; as is.
 
+The pieces define each result; they need not be how it is computed. Many kernels give every
+entry the same bits at any batch size (on this CPU most convolutions do at every N >= 2, and
+the attention), so each wrapped op checks, once per argument signature (shapes, strides,
+dtype, device, threads), whether one whole-batch call gives the pieces' bits and layout on
+random arguments of that signature, and from then on makes one call where it does and the
+pieces where it does not (`as_in_fixed_chunks`). A kernel is picked by the shapes, not the
+values, so the verdict holds for every batch of that signature. It catches what a fixed rule
+cannot foresee: a 1x1 convolution goes to oneDNN at 16 samples and to PyTorch's own kernel
+below, on one thread; GEMMs reblock by their row count. The first batch of each size pays for
+the check (about twice its ops' time).
+
 The same holds on a GPU (fixed shapes give cuBLAS/cuDNN/SDPA one kernel each);
 `scripts/gpu_invariance.py` checks it there.
 
@@ -83,12 +94,69 @@ def in_fixed_chunks(
     return torch.cat(outs)
 
 
+def _signature(args: tuple[torch.Tensor | None, ...]) -> tuple[Any, ...]:
+    """What picks a kernel: each argument's shape, strides, dtype and device, and the threads."""
+    return (
+        torch.get_num_threads(),
+        *(None if t is None else (tuple(t.shape), t.stride(), t.dtype, t.device) for t in args),
+    )
+
+
+def _probe(t: torch.Tensor | None, g: torch.Generator) -> torch.Tensor | None:
+    """A random stand-in for a floating-point argument, in its layout (zeros would hide any
+    reduction order, and a layout can pick the kernel)."""
+    if t is None or not t.is_floating_point():
+        return t
+    noise = torch.randn(t.shape, generator=g, dtype=torch.float32)
+    return torch.empty_like(t).copy_(noise)  # t's strides where they are dense, else contiguous
+
+
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """The same bits in the same layout (the next op's kernel can depend on the layout)."""
+    return a.stride() == b.stride() and torch.equal(a, b)
+
+
+def as_in_fixed_chunks(
+    owner: object,
+    fn: Callable[..., torch.Tensor],
+    size: int,
+    x: torch.Tensor,
+    *more: torch.Tensor | None,
+) -> torch.Tensor:
+    """`in_fixed_chunks(fn, size, x, *more)`'s bits, from one whole-batch call where it gives them.
+
+    A kernel's blocking is picked by the shapes it is given, not by the values, so whether one
+    call over the whole dim 0 gives every entry the bits its fixed-size chunks give it is a
+    property of the shapes. `owner` (the module) keeps that verdict per argument signature: the
+    first call with a signature runs both ways on random arguments of those shapes and compares
+    them bitwise; every later call with it takes the whole call where they matched and the
+    chunks where they did not. (On this CPU most convolutions match at every N >= 2; a 1x1
+    convolution switches kernels at 16 samples, and GEMMs reblock by their row count.) Off when
+    cuDNN benchmarks its algorithms, whose choice then depends on timing, not on shapes.
+    """
+    if x.shape[0] == size or torch.backends.cudnn.benchmark:
+        return in_fixed_chunks(fn, size, x, *more)
+    verdicts: dict[tuple[Any, ...], bool] = owner.__dict__.setdefault("_whole_call_verdicts", {})
+    args = (x, *more)
+    key = _signature(args)
+    whole = verdicts.get(key)
+    if whole is None:
+        g = torch.Generator().manual_seed(0)
+        first, *rest = (_probe(t, g) for t in args)
+        assert first is not None
+        laid_out = _signature((first, *rest)) == key  # the probe kept every argument's strides
+        whole = laid_out and _same(fn(first, *rest), in_fixed_chunks(fn, size, first, *rest))
+        verdicts[key] = whole
+    return fn(*args) if whole else in_fixed_chunks(fn, size, x, *more)
+
+
 class BatchInvariantLinear(torch.nn.Linear):
     """Linear computed in GEMMs of exactly LINEAR_ROWS rows, whatever the input's rank."""
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:  # nn.Linear's name: callers pass input=
         rows = input.reshape(-1, input.shape[-1])  # (M, K)
-        y = in_fixed_chunks(lambda r: F.linear(r, self.weight, self.bias), LINEAR_ROWS, rows)
+        linear = lambda r: F.linear(r, self.weight, self.bias)  # noqa: E731
+        y = as_in_fixed_chunks(self, linear, LINEAR_ROWS, rows)
         return y.reshape(*input.shape[:-1], y.shape[-1])  # (..., N)
 
 
@@ -103,14 +171,16 @@ class BatchInvariantConv2d(torch.nn.Conv2d):
         # One memory layout too: a channels-last piece would get another kernel than a
         # contiguous one, and zero padding (contiguous) would change which a frame gets.
         conv = super().forward
-        return in_fixed_chunks(lambda x: conv(x.contiguous()), self.samples_per_call, input)
+        return as_in_fixed_chunks(
+            self, lambda x: conv(x.contiguous()), self.samples_per_call, input
+        )
 
 
 class BatchInvariantGroupNorm(torch.nn.GroupNorm):
     """GroupNorm run one sample at a time, so the kernel always sees N = 1."""
 
     def forward(self, input: torch.Tensor) -> torch.Tensor:
-        return in_fixed_chunks(super().forward, 1, input)
+        return as_in_fixed_chunks(self, super().forward, 1, input)
 
 
 class BatchInvariantAttnProcessor:
@@ -159,7 +229,8 @@ class BatchInvariantAttnProcessor:
             )
 
         mask = attention_mask if batched_mask else None
-        return in_fixed_chunks(call, per_call, hidden_states, encoder_hidden_states, mask, temb)
+        args = (hidden_states, encoder_hidden_states, mask, temb)
+        return as_in_fixed_chunks(self, call, per_call, *args)
 
 
 def make_batch_invariant(
