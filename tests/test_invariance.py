@@ -178,6 +178,19 @@ def test_a_whole_call_is_taken_where_it_gave_the_pieces_bits_and_only_then():
     assert by_count.rows == [4, 4, 4]  # the whole call was refused for good
 
 
+def test_a_small_input_is_padded_to_the_fewest_rows_that_give_the_pieces_bits():
+    """A GEMM of 2 rows sums in another order than one of 4 or more: a lone frame's timestep
+    MLP need not be padded to a whole 64-row piece, only to the 4 rows that match it."""
+    below_four = _Calls(lambda t: t + (t.shape[0] < 4))
+    owner = _Owner()
+    x = torch.randn(2, 3)
+    for _ in range(2):
+        below_four.rows.clear()
+        out = as_in_fixed_chunks(owner, below_four, 64, x)
+        torch.testing.assert_close(out, x, atol=0, rtol=0)
+    assert below_four.rows == [4]
+
+
 def test_a_whole_call_that_changes_the_layout_is_refused():
     """Same values in other strides would let the next op pick another kernel."""
 
@@ -235,9 +248,9 @@ def test_a_convolution_whose_kernel_switches_with_the_batch_keeps_its_pieces(ker
             plain = torch.nn.Conv2d.forward(conv, x)
             torch.testing.assert_close(alone, in_batch[:1], atol=0, rtol=0)
             torch.testing.assert_close(conv(x[5:]), in_batch[5:], atol=0, rtol=0)
-        verdicts = {key[1][0]: whole for key, whole in conv._whole_call_verdicts.items()}
+        verdicts = {key[1][0]: rows for key, rows in conv._chunk_size_verdicts.items()}
         if kernel == 1:
-            assert verdicts[(32, 64, 16, 16)] is False
+            assert verdicts[(32, 64, 16, 16)] == 4  # pieces
             assert not torch.equal(plain[:1], alone)  # the switch the check caught
     finally:
         torch.set_num_threads(threads)

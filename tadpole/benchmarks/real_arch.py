@@ -10,9 +10,9 @@
 
 Each (model, dtype, batch-invariant mode) runs in its own process, so peak RSS is its own.
 Per run: one frame alone, then the same frame (same seed) first in a batch of `--frames`,
-twice; s/frame is the second batch's time per frame ("first": the first batch's, which with
-the mode on also pays for checking, once per op and shape, which ops may run whole), the
-shift is |reward alone - reward in the batch|.
+then `--repeats` more times; s/frame is the median repeat's time per frame ("first": the
+first batch's, which with the mode on also pays for checking, once per op and shape, which
+ops may run whole), the shift is |reward alone - reward in the batch|.
 Heavy: the full-size UNet at 512 px takes minutes per frame on a 2-core CPU.
 """
 
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -99,9 +100,9 @@ def _random_sd21(dtype_name: str, batch_invariant: bool, device: str = "cpu"):
     )
 
 
-def _one(model: str, folder: str, dtype: str, invariant: bool, frames: int) -> dict:
-    """One measurement, in this process: a frame alone, then first in a batch of `frames`
-    (twice: the first batch of a shape is not the steady cost)."""
+def _one(model: str, folder: str, dtype: str, invariant: bool, frames: int, repeats: int) -> dict:
+    """One measurement, in this process: a frame alone, then first in a batch of `frames`,
+    1 + `repeats` times (the first batch of a shape is not the steady cost)."""
     import numpy as np
 
     from tadpole.server.diffusion import DiffusionScorer
@@ -119,7 +120,7 @@ def _one(model: str, folder: str, dtype: str, invariant: bool, frames: int) -> d
     prompt = "a person standing"
     alone = scorer.score([ScoreJob(batch[:1], prompt, seeds[:1])])[0]  # also the warm-up
     per_frame = []
-    for _ in range(2):
+    for _ in range(1 + repeats):
         t0 = time.perf_counter()
         together = scorer.score([ScoreJob(batch, prompt, seeds)])[0]
         per_frame.append((time.perf_counter() - t0) / frames)
@@ -128,7 +129,7 @@ def _one(model: str, folder: str, dtype: str, invariant: bool, frames: int) -> d
         "dtype": dtype,
         "invariant": invariant,
         "load_s": load_s,
-        "s_per_frame": per_frame[1],
+        "s_per_frame": statistics.median(per_frame[1:]),
         "first_s_per_frame": per_frame[0],
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
         "shift": float(abs(alone.reward[0] - together.reward[0])),
@@ -142,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dtypes", default="float32,bfloat16", help="comma list of dtypes")
     parser.add_argument("--modes", default="off,on", help="batch-invariant modes: off,on")
     parser.add_argument("--frames", type=int, default=2, help="frames in the batch (>= 2)")
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="timed batches after the first (median)"
+    )
     parser.add_argument("--model-dir", help="an existing real-width model folder to reuse")
     parser.add_argument(
         "--one",
@@ -150,11 +154,14 @@ def main(argv: list[str] | None = None) -> int:
         help="internal: measure one combination in this process (the parent runs each so)",
     )
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
     if args.frames < 2:
         parser.error("--frames must be at least 2 (a batch to compare a lone frame with)")
     if args.one:
         model, folder, dtype, mode = args.one
-        print(json.dumps(_one(model, folder, dtype, mode == "on", args.frames)), flush=True)
+        result = _one(model, folder, dtype, mode == "on", args.frames, args.repeats)
+        print(json.dumps(result), flush=True)
         return 0
     from tadpole.server.models import offline
 
@@ -179,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
             for dtype in args.dtypes.split(","):
                 for mode in args.modes.split(","):
                     cmd = [sys.executable, "-m", "tadpole.benchmarks.real_arch"]
-                    cmd += ["--frames", str(args.frames), "--one", model, folder or "-"]
+                    cmd += ["--frames", str(args.frames), "--repeats", str(args.repeats)]
+                    cmd += ["--one", model, folder or "-"]
                     cmd += [dtype, mode]
                     out = subprocess.run(cmd, capture_output=True, text=True)
                     if out.returncode:

@@ -116,6 +116,13 @@ def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
     return a.stride() == b.stride() and torch.equal(a, b)
 
 
+def _chunk_sizes(n: int, size: int) -> list[int]:
+    """What may stand in for chunks of `size` at n entries: one whole call, or for fewer
+    entries than `size`, one call padded to a power of two between them."""
+    smaller = [2**k for k in range(1, size.bit_length()) if n < 2**k < size]
+    return [n, *smaller]
+
+
 def as_in_fixed_chunks(
     owner: object,
     fn: Callable[..., torch.Tensor],
@@ -123,31 +130,37 @@ def as_in_fixed_chunks(
     x: torch.Tensor,
     *more: torch.Tensor | None,
 ) -> torch.Tensor:
-    """`in_fixed_chunks(fn, size, x, *more)`'s bits, from one whole-batch call where it gives them.
+    """`in_fixed_chunks(fn, size, x, *more)`'s bits, from one call where one call gives them.
 
     A kernel's blocking is picked by the shapes it is given, not by the values, so whether one
     call over the whole dim 0 gives every entry the bits its fixed-size chunks give it is a
     property of the shapes. `owner` (the module) keeps that verdict per argument signature: the
-    first call with a signature runs both ways on random arguments of those shapes and compares
-    them bitwise; every later call with it takes the whole call where they matched and the
-    chunks where they did not. (On this CPU most convolutions match at every N >= 2; a 1x1
-    convolution switches kernels at 16 samples, and GEMMs reblock by their row count.) Off when
-    cuDNN benchmarks its algorithms, whose choice then depends on timing, not on shapes.
+    first call with a signature compares, on random arguments of those shapes, the chunks with
+    one whole call, and for fewer entries than `size` with one call padded to each power of two
+    below `size`; every later call takes the first that gave the chunks' bits and layout, or
+    the chunks. (On this CPU most convolutions match at every N >= 2; a 1x1 convolution
+    switches kernels at 16 samples, and a GEMM of 2 rows sums in another order than one of 4 or
+    more.) Off when cuDNN benchmarks its algorithms, whose choice then depends on timing.
     """
     if x.shape[0] == size or torch.backends.cudnn.benchmark:
         return in_fixed_chunks(fn, size, x, *more)
-    verdicts: dict[tuple[Any, ...], bool] = owner.__dict__.setdefault("_whole_call_verdicts", {})
+    verdicts: dict[tuple[Any, ...], int] = owner.__dict__.setdefault("_chunk_size_verdicts", {})
     args = (x, *more)
     key = _signature(args)
-    whole = verdicts.get(key)
-    if whole is None:
+    rows = verdicts.get(key)
+    if rows is None:
         g = torch.Generator().manual_seed(0)
         first, *rest = (_probe(t, g) for t in args)
         assert first is not None
-        laid_out = _signature((first, *rest)) == key  # the probe kept every argument's strides
-        whole = laid_out and _same(fn(first, *rest), in_fixed_chunks(fn, size, first, *rest))
-        verdicts[key] = whole
-    return fn(*args) if whole else in_fixed_chunks(fn, size, x, *more)
+        rows = size
+        if _signature((first, *rest)) == key:  # the probe kept every argument's strides
+            reference = in_fixed_chunks(fn, size, first, *rest)
+            for candidate in _chunk_sizes(x.shape[0], size):
+                if _same(in_fixed_chunks(fn, candidate, first, *rest), reference):
+                    rows = candidate
+                    break
+        verdicts[key] = rows
+    return in_fixed_chunks(fn, rows, x, *more)
 
 
 class BatchInvariantLinear(torch.nn.Linear):
