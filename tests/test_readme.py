@@ -270,9 +270,10 @@ def test_the_batch_invariant_cost_is_one_figure_everywhere():
         "tadpole/server/invariant.py": (ROOT / "tadpole" / "server" / "invariant.py").read_text(),
         "serve --help": helps["batch_invariant"],
     }
-    for name, text in sources.items():
-        text = " ".join(text.split())
-        assert re.search(r"1\.1-1\.3x (s/frame )?in float32 and 0\.9-1\.2x in bfloat16", text), name
+    figure = r"(\d\.\d+-\d\.\d+)x (?:s/frame )?in float32 and (\d\.\d+-\d\.\d+)x in bfloat16"
+    found = {name: re.findall(figure, " ".join(text.split())) for name, text in sources.items()}
+    assert all(len(f) == 1 for f in found.values()), found  # each says it once
+    assert len({f[0] for f in found.values()}) == 1, found  # and the same
 
 
 def test_the_readme_goes_install_commands_endpoint_job_docker_ray():

@@ -98,7 +98,7 @@ def _signature(args: tuple[torch.Tensor | None, ...]) -> tuple[Any, ...]:
     """What picks a kernel: each argument's shape, strides, dtype and device, and the threads."""
     return (
         torch.get_num_threads(),
-        *(None if t is None else (tuple(t.shape), t.stride(), t.dtype, t.device) for t in args),
+        *(None if t is None else (t.shape, t.stride(), t.dtype, t.device) for t in args),
     )
 
 
