@@ -119,9 +119,9 @@ class ServeConfig:
     batch_invariant: Literal["auto", "on", "off"] = field(
         default="auto",
         metadata={
-            "help": "diffusion scorers: run every batch-sensitive op on fixed-shape pieces, so a "
-            "frame's reward does not depend on its batch company (auto: on on CPU, where it "
-            "cost 1.1-1.3x s/frame in float32 and 0.9-1.2x in bfloat16 on the real-width model; "
+            "help": "diffusion scorers: give every batch-sensitive op the bits of fixed-shape "
+            "pieces, so a frame's reward does not depend on its batch company (auto: on on "
+            "CPU, where it cost 0.7-1.1x s/frame in float32 and 0.9-1.1x in bfloat16 on the real-width model; "
             "off on GPU)"
         },
     )

@@ -43,11 +43,13 @@ the check (about twice its ops' time).
 The same holds on a GPU (fixed shapes give cuBLAS/cuDNN/SDPA one kernel each);
 `scripts/gpu_invariance.py` checks it there.
 
-Cost (`tadpole bench real-arch`, real-width model, 2-core CPU at load 1-3, 3 runs): 1.1-1.3x
-s/frame in float32 and 0.9-1.2x in bfloat16 against the mode off. On the shipped toy model
-(`tadpole bench per-frame`, 1 thread) invariant / plain throughput is 0.91 at batch 2 and 0.82
-at batch 16: a piece of 4 samples runs about as fast per sample as the whole batch at batch 2,
-but at batch 16 the whole batch's larger kernels are worth about a fifth more on this CPU.
+Cost (`tadpole bench real-arch --repeats 5`, real-width model, 2-core CPU at load 0.8-1.2, 3
+runs): 0.7-1.1x s/frame in float32 and 0.9-1.1x in bfloat16 against the mode off, the machine's
+noise being larger than the mode's cost; the first batch of each size pays for its checks. On
+the shipped toy model (`tadpole bench per-frame`, 1 thread, 5 rounds, 3 runs) invariant / plain
+throughput is 0.94-0.98 at batch 2 and 0.96-1.14 at batch 16: at batch 16 only the 22 1x1
+convolutions keep their pieces (at 32 samples they would switch kernels), and a lone frame's
+two-row timestep GEMMs are padded to 4 rows.
 """
 
 from __future__ import annotations
