@@ -121,8 +121,8 @@ class ServeConfig:
         metadata={
             "help": "diffusion scorers: give every batch-sensitive op the bits of fixed-shape "
             "pieces, so a frame's reward does not depend on its batch company (auto: on on "
-            "CPU, where it cost 0.7-1.1x s/frame in float32 and 0.9-1.1x in bfloat16 on the real-width model; "
-            "off on GPU)"
+            "CPU, where it cost 0.7-1.1x s/frame in float32 and 0.9-1.1x in bfloat16 on the "
+            "real-width model; off on GPU)"
         },
     )
     noise_range: tuple[int, int] = field(
