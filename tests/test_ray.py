@@ -108,7 +108,9 @@ def job_argv(address: str, run_dir: Path, *extra: str, steps: int = 480) -> list
 @pytest.mark.timeout(1500)
 def test_job_on_two_nodes_places_roles_scales_restarts_and_loses_nothing(ray_cluster, tmp_path):
     run_dir, log = tmp_path / "run", tmp_path / "run.log"
-    argv = job_argv(ray_cluster.address, run_dir, "--checkpoint-every", "80", steps=1600)
+    # Steps enough that the job outlasts its four kills and restarts on a loaded box (at load 6,
+    # 1600 ran out while the last actor killed was already being stopped: nothing to restart).
+    argv = job_argv(ray_cluster.address, run_dir, "--checkpoint-every", "80", steps=3200)
     with open(log, "w") as out:
         proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, env=ray_cluster.env)
     try:
