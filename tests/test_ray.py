@@ -372,3 +372,28 @@ def test_bench_says_why_ray_did_not_start(monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("tadpole bench ray: Ray did not start: "), err
     assert "object store memory" in err[0] and "minimum" in err[0], err
+
+
+def test_a_restarted_server_waits_for_its_predecessors_port_and_then_takes_it():
+    """A Process restarted on the same node reuses its predecessor's port (its clients keep the
+    address), and the predecessor holds it while it drains after its SIGTERM: the restart must
+    wait for the port, not fail its start on it (that cost reward-0 all its restarts once)."""
+    import socket
+    import threading
+
+    from tadpole.job.ray_actors import wait_free
+
+    held = socket.socket()
+    held.bind((NODE_IP, 0))
+    held.listen()
+    port = held.getsockname()[1]
+    try:
+        assert wait_free(NODE_IP, port, 0.2) is False  # the predecessor still listens
+        freed: list[bool] = []
+        waiter = threading.Thread(target=lambda: freed.append(wait_free(NODE_IP, port, 120)))
+        waiter.start()
+        held.close()
+        waiter.join(120)
+        assert freed == [True]
+    finally:
+        held.close()

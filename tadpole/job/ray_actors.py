@@ -35,6 +35,30 @@ ACTOR_ID = "<tadpole:actor-id>"
 """Placeholder for an actor's id: NAME on the first start, NAME~k after the k-th restart."""
 
 
+PORT_WAIT_S = 30.0
+"""How long a restarted server waits for its predecessor's port: the predecessor gets SIGTERM
+through its lifeline when its worker dies and holds the port while it drains (`tadpole serve`:
+its grace and stop bound, a few seconds; longer on a loaded node)."""
+
+
+def wait_free(host: str, port: int, timeout_s: float) -> bool:
+    """Whether (host, port) could be bound within `timeout_s`, asked every 50 ms: a restart on
+    the same node reuses its predecessor's port, so its clients reconnect to the same address."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    until = time.monotonic() + timeout_s
+    while True:
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as gRPC binds
+            try:
+                probe.bind((host, port))
+                return True
+            except OSError:
+                pass
+        if time.monotonic() >= until:
+            return False
+        time.sleep(0.05)
+
+
 # --- the Ray actors ------------------------------------------------------------------------
 
 
@@ -162,7 +186,10 @@ class Process:
             return self.host
         if arg == PORT:
             previous: tuple[str, int] | None = _get(self.registry.previous.remote(self.spec.name))
-            return str(previous[1]) if previous and previous[0] == self.host else "0"
+            if not previous or previous[0] != self.host:
+                return "0"
+            wait_free(self.host, previous[1], PORT_WAIT_S)  # else the child says it is taken
+            return str(previous[1])
         if arg == PORT_FILE:
             return os.path.join(self.tmp, "port")
         if arg == ACTOR_ID:
