@@ -352,3 +352,25 @@ def test_gpu_invariance_script_runs_on_a_cpu_with_tiny_shapes(tmp_path):
         (2, "off"),
         (2, "on"),
     ]
+
+
+def test_the_wrapped_attention_hands_its_inner_processor_only_what_it_was_given():
+    """The wrapper's own names must not leak into the call (a shadowed `args` once handed the
+    inner processor the batch again as extra positional arguments)."""
+    from diffusers.models.attention_processor import Attention, AttnProcessor2_0
+
+    seen: list[tuple[int, dict]] = []
+
+    class Recording(AttnProcessor2_0):
+        def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None,
+                     temb=None, *args, **kwargs):  # fmt: skip
+            seen.append((len(args), dict(kwargs)))
+            return super().__call__(attn, hidden_states, encoder_hidden_states, attention_mask,
+                                    temb)  # fmt: skip
+
+    attn = Attention(64, heads=1, dim_head=64)
+    attn.set_processor(Recording())
+    make_batch_invariant(attn)
+    with torch.inference_mode():
+        attn(torch.randn(3, 16, 64))
+    assert seen and all(call == (0, {}) for call in seen), seen

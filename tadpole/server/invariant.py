@@ -244,8 +244,8 @@ class BatchInvariantAttnProcessor:
             )
 
         mask = attention_mask if batched_mask else None
-        args = (hidden_states, encoder_hidden_states, mask, temb)
-        return as_in_fixed_chunks(self, call, per_call, *args)
+        batched = (hidden_states, encoder_hidden_states, mask, temb)  # `args` is call's
+        return as_in_fixed_chunks(self, call, per_call, *batched)
 
 
 def make_batch_invariant(
